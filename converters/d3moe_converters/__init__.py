@@ -1,0 +1,1 @@
+"""Converters from NAVSIM/OpenScene logs and ROS bags to the d3moe MCAP log contract."""

@@ -1,0 +1,215 @@
+"""NAVSIM -> MCAP: the source iterator, the pure mapping and an injected ``LogWriter`` put together.
+
+Memory stays bounded: the pickle (poses, boxes, paths; no pixels) is held whole, images are read one
+keyframe at a time and written straight through.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+from d3moe_converters.navsim.mapping import frame_to_contract
+from d3moe_converters.navsim.source import NavsimSource
+from d3moe_logs.contract import CONVERT_REPORT_METADATA_NAME, Source
+from d3moe_logs.errors import D3moeError
+from d3moe_logs.logbuild import ContractFrame, image_size, log_extent, write_frame, write_map
+from d3moe_logs.maps import MapData, load_map
+from d3moe_logs.metadata import LogMetadata
+from d3moe_logs.records import Agents
+from d3moe_logs.writer import LogWriter
+
+log = logging.getLogger(__name__)
+
+MAX_MISSING_EXAMPLES = 5
+
+
+@dataclass
+class ConvertReport:
+    log_name: str
+    output: str | None  # None when the log failed and nothing was written
+    frames: int = 0
+    images: int = 0
+    missing_images: int = 0
+    missing_examples: list[str] = field(default_factory=list)
+    style_pools: int = 0
+    has_agents: bool = False
+    has_map: bool = False
+    frame_gaps: int = 0  # timestamp jumps larger than 1.5 keyframe periods, kept as they are
+    bytes_out: int = 0
+    image_bytes: int = 0
+    seconds: float = 0.0
+    error: str | None = None
+
+    @property
+    def ok(self) -> bool:
+        return self.error is None
+
+    def to_record(self) -> dict[str, str]:
+        return {k: json.dumps(v) if not isinstance(v, str) else v for k, v in asdict(self).items() if v is not None}
+
+
+def _load_map(log_name: str, maps_dir: Path | None, frames: Sequence[ContractFrame]) -> MapData | None:
+    if maps_dir is None:
+        return None
+    path = maps_dir / f"{log_name}.geojson"
+    if not path.is_file():
+        return None
+    return load_map(path).crop(log_extent(frames))
+
+
+def convert_log(
+    source: NavsimSource,
+    log_name: str,
+    output: Path,
+    *,
+    cameras: Sequence[str] | None = None,
+    maps_dir: Path | None = None,
+    style_pool: bool = True,
+    progress: Callable[[int], None] | None = None,
+) -> ConvertReport:
+    """Convert one log to ``output``. A failure returns a report with ``error`` set and leaves no file."""
+    t0 = time.perf_counter()
+    report = ConvertReport(log_name=log_name, output=None)
+    try:
+        raw_frames = source.load_frames(log_name)
+        pkl_path = source.log_path(log_name)
+        frames = [frame_to_contract(f, cameras=cameras, where=f"{pkl_path} frame {i}") for i, f in enumerate(raw_frames)]
+        if not frames:
+            raise D3moeError(f"{pkl_path}: the log has no frames")
+        m = _load_map(log_name, maps_dir, frames)
+        pools = [None] * len(frames)
+        if style_pool:
+            from d3moe_logs.styles import style_pools_for_sequence
+
+            pools = style_pools_for_sequence(
+                [f.ego for f in frames],
+                [f.agents if f.agents is not None else Agents.empty(f.log_time_ns) for f in frames],
+                map=m,
+            )
+        cams = tuple(c.name for c in frames[0].cameras)
+        first = raw_frames[0]
+        meta = LogMetadata(
+            source=Source.NAVSIM,
+            log_name=log_name,
+            map_location=str(first.get("map_location", "")),
+            cameras=cams,
+            extra={
+                "split": source.split,
+                "has_agents": json.dumps(frames[0].agents is not None),
+                "has_map": json.dumps(m is not None),
+                "source_pickle": f"navsim_logs/{source.split}/{log_name}.pkl",
+            },
+        )
+        sizes: dict[str, tuple[int, int]] = {}
+        output.parent.mkdir(parents=True, exist_ok=True)
+        with LogWriter(output, metadata=meta) as w:
+            # Nothing of the input is lost: the source pickle travels as an attachment.
+            w.add_attachment(
+                meta.extra["source_pickle"],
+                pkl_path.read_bytes(),
+                media_type="application/x-python-pickle",
+                log_time_ns=frames[0].log_time_ns,
+            )
+            if m is not None:
+                write_map(w, m, frames[0].log_time_ns)
+                report.has_map = True
+            prev_t: int | None = None
+            for frame, pool in zip(frames, pools):
+                loaded = []
+                for cam in frame.cameras:
+                    data = source.read_blob(cam.source_path)
+                    if data is None:
+                        report.missing_images += 1
+                        if len(report.missing_examples) < MAX_MISSING_EXAMPLES:
+                            report.missing_examples.append(cam.source_path or f"{frame.ego.token}/{cam.name} (no data_path)")
+                        loaded.append(replace(cam, data=None, width=sizes.get(cam.name, (0, 0))[0], height=sizes.get(cam.name, (0, 0))[1]))
+                        continue
+                    if cam.name not in sizes:
+                        sizes[cam.name] = image_size(data)
+                    wh = sizes[cam.name]
+                    loaded.append(replace(cam, data=data, width=wh[0], height=wh[1]))
+                    report.image_bytes += len(data)
+                report.images += write_frame(w, replace(frame, cameras=tuple(loaded)), style_pool=pool)
+                report.frames += 1
+                report.style_pools += pool is not None
+                if prev_t is not None and frame.log_time_ns - prev_t > 750_000_000:
+                    report.frame_gaps += 1
+                prev_t = frame.log_time_ns
+                if progress is not None:
+                    progress(1)
+            report.has_agents = frames[0].agents is not None
+            report.seconds = time.perf_counter() - t0
+            w.add_metadata(CONVERT_REPORT_METADATA_NAME, report.to_record())
+        report.output = str(output)
+        report.bytes_out = output.stat().st_size
+    except D3moeError as exc:
+        report.error = str(exc)
+        report.output = None
+        log.warning("log %s failed: %s", log_name, exc)
+    report.seconds = time.perf_counter() - t0
+    return report
+
+
+def _convert_one(args: tuple[Path, str, str, Path, tuple[str, ...] | None, Path | None, bool]) -> ConvertReport:
+    root, split, log_name, out_dir, cameras, maps_dir, style_pool = args
+    return convert_log(
+        NavsimSource(root, split), log_name, out_dir / f"{log_name}.mcap", cameras=cameras, maps_dir=maps_dir, style_pool=style_pool
+    )
+
+
+def convert_navsim(
+    data_root: str | Path,
+    split: str,
+    out_dir: str | Path,
+    *,
+    logs: Sequence[str] | None = None,
+    cameras: Sequence[str] | None = None,
+    workers: int = 1,
+    maps_dir: str | Path | None = None,
+    style_pool: bool = True,
+    on_frames: Callable[[int], None] | None = None,
+    on_log: Callable[[ConvertReport], None] | None = None,
+) -> list[ConvertReport]:
+    """Convert every (or the named) log of a split into ``out_dir/<log_name>.mcap``.
+
+    ``maps_dir`` defaults to ``ROOT/maps`` when that folder exists. With ``workers > 1`` logs convert in
+    parallel processes and ``on_frames`` is called once per finished log.
+    """
+    source = NavsimSource(Path(data_root), split)
+    names = source.log_names()
+    if logs:
+        missing = [n for n in logs if n not in names]
+        if missing:
+            raise D3moeError(f"no such log in {source.logs_dir}: {', '.join(missing)}")
+        names = [n for n in names if n in set(logs)]
+    if not names:
+        raise D3moeError(f"{source.logs_dir}: no .pkl logs found")
+    maps = Path(maps_dir) if maps_dir is not None else (source.maps_dir if source.maps_dir.is_dir() else None)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    reports: list[ConvertReport] = []
+    cams = tuple(cameras) if cameras is not None else None
+    if workers <= 1 or len(names) == 1:
+        for n in names:
+            r = convert_log(source, n, out / f"{n}.mcap", cameras=cams, maps_dir=maps, style_pool=style_pool, progress=on_frames)
+            reports.append(r)
+            if on_log:
+                on_log(r)
+        return reports
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        futs = [pool.submit(_convert_one, (source.data_root, split, n, out, cams, maps, style_pool)) for n in names]
+        for fut in as_completed(futs):
+            r = fut.result()
+            reports.append(r)
+            if on_frames:
+                on_frames(r.frames)
+            if on_log:
+                on_log(r)
+    order = {n: i for i, n in enumerate(names)}
+    return sorted(reports, key=lambda r: order[r.log_name])

@@ -1,0 +1,108 @@
+"""``d3moe-logs convert navsim | rosbag``: sources to d3moe MCAP logs."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from d3moe_logs.cli._common import human_bytes, progress
+from d3moe_logs.contract import CAMERAS
+
+
+def parse_cameras(value: str) -> tuple[str, ...] | None:
+    if value.strip().lower() == "all":
+        return None
+    cams = tuple(c.strip() for c in value.split(",") if c.strip())
+    bad = [c for c in cams if c not in CAMERAS]
+    if bad:
+        raise click.BadParameter(f"unknown camera(s) {', '.join(bad)}; choose from {', '.join(CAMERAS)} or 'all'")
+    return cams
+
+
+@click.group()
+def convert() -> None:
+    """Convert NAVSIM/OpenScene logs or ROS bags into d3moe MCAP logs."""
+
+
+@convert.command("navsim")
+@click.option("--data-root", required=True, type=click.Path(file_okay=False), help="ROOT holding navsim_logs/ and sensor_blobs/.")
+@click.option("--split", required=True, help="Split folder name, e.g. mini, trainval, test, synth.")
+@click.option("--logs", "log_names", multiple=True, help="Only these log names (repeatable).")
+@click.option("--cameras", default="all", show_default=True, help="'all' or a comma list such as CAM_F0,CAM_L0.")
+@click.option("--workers", default=1, show_default=True, type=click.IntRange(1, 64), help="Logs converted in parallel.")
+@click.option("--maps", "maps_dir", type=click.Path(file_okay=False), default=None, help="GeoJSON maps folder (default ROOT/maps if present).")
+@click.option("--no-style-pool", is_flag=True, help="Skip synthesising the aggressive/normal/conservative style pool.")
+@click.option("-o", "--out-dir", required=True, type=click.Path(file_okay=False), help="Writes OUT_DIR/<log_name>.mcap.")
+def convert_navsim_cmd(
+    data_root: str,
+    split: str,
+    log_names: tuple[str, ...],
+    cameras: str,
+    workers: int,
+    maps_dir: str | None,
+    no_style_pool: bool,
+    out_dir: str,
+) -> None:
+    """NAVSIM/OpenScene logs to one MCAP per log.
+
+    \b
+    Example:
+      d3moe-logs synth navsim -o world --logs 2 --frames 40
+      d3moe-logs convert navsim --data-root world --split synth -o logs/
+    """
+    from d3moe_converters.navsim import convert_navsim
+    from d3moe_converters.navsim.source import NavsimSource
+
+    cams = parse_cameras(cameras)
+    src = NavsimSource(Path(data_root), split)
+    names = list(log_names) or src.log_names()
+    bar = progress(None, "convert", "frame")
+    failed = 0
+
+    def on_log(r: object) -> None:
+        nonlocal failed
+        from d3moe_converters.navsim import ConvertReport
+
+        assert isinstance(r, ConvertReport)
+        bar.clear()
+        if not r.ok:
+            failed += 1
+            click.echo(f"FAILED {r.log_name}: {r.error}", err=True)
+            return
+        line = (
+            f"{r.output}: {r.frames} keyframes, {r.images} images, {r.style_pools} style pools, "
+            f"{human_bytes(r.bytes_out)} in {r.seconds:.1f} s"
+        )
+        click.echo(line)
+        if r.missing_images:
+            click.echo(f"  {r.missing_images} sensor files missing or unreadable, e.g. {', '.join(r.missing_examples[:3])}")
+        if r.frame_gaps:
+            click.echo(f"  {r.frame_gaps} timestamp gaps kept as they are")
+
+    try:
+        convert_navsim(
+            data_root,
+            split,
+            out_dir,
+            logs=names,
+            cameras=cams,
+            workers=workers,
+            maps_dir=maps_dir,
+            style_pool=not no_style_pool,
+            on_frames=bar.update,
+            on_log=on_log,
+        )
+    finally:
+        bar.close()
+    if failed:
+        raise click.ClickException(f"{failed} of {len(names)} logs failed (see above); the others were written")
+
+
+try:  # the ROS converter registers itself when its module exists
+    from d3moe_converters.rosbag.cli import convert_rosbag_cmd
+
+    convert.add_command(convert_rosbag_cmd, "rosbag")
+except ModuleNotFoundError as _exc:  # pragma: no cover - until the ROS converter lands
+    if not (_exc.name or "").startswith("d3moe_converters.rosbag"):
+        raise

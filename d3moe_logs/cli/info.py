@@ -1,0 +1,79 @@
+"""``d3moe-logs info``: what is in a log."""
+
+from __future__ import annotations
+
+import json
+
+import click
+
+from d3moe_logs.cli._common import human_bytes
+
+
+@click.command()
+@click.argument("files", nargs=-1, required=True, type=click.Path(dir_okay=False))
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON document (a list, one entry per file).")
+def info(files: tuple[str, ...], as_json: bool) -> None:
+    """Topics (schema, count, rate), duration, keyframes, cameras, style pool and source metadata.
+
+    \b
+    Example:
+      d3moe-logs info out/synth-0-0.mcap
+      d3moe-logs info out/*.mcap --json | jq '.[].keyframes'
+    """
+    from d3moe_logs.inspect import describe
+
+    docs = [describe(f) for f in files]
+    if as_json:
+        click.echo(json.dumps(docs, indent=2))
+        return
+    for i, d in enumerate(docs):
+        if i:
+            click.echo("")
+        click.echo(f"{d['path']}")
+        click.echo(
+            f"  log {d['log_name']}  source {d['source']}  map {d['map_location'] or '-'}  "
+            f"schema v{d['schema_version']}  tool {d['tool_version']}"
+        )
+        click.echo(
+            f"  duration {d['duration_s']:.1f} s  keyframes {d['keyframes']}  messages {d['messages']}  "
+            f"frames {d['world_frame']}/{d['ego_frame']}  cameras {', '.join(d['cameras']) or 'none'}"
+        )
+        notes = []
+        if not d["has_agents"]:
+            notes.append("no agents (test split, or no detections in the source)")
+        if not d["has_map"]:
+            notes.append("no map (map metrics DAC/DDC/LK will be absent)")
+        if not d["replayable"]:
+            notes.append("cannot be replayed: no camera images" if not d["cameras"] else "too few keyframes to replay")
+        for k, v in d["extra"].items():
+            if k.startswith("detected_") or k in ("split", "bags"):
+                click.echo(f"  {k}: {v}")
+        rows = [
+            [t["topic"], t["schema"], str(t["count"]), "-" if t["rate_hz"] is None else f"{t['rate_hz']:.2f}"]
+            for t in d["topics"]
+        ]
+        click.echo("  topics:")
+        w0 = max(len(r[0]) for r in rows) if rows else 5
+        w1 = max(len(r[1]) for r in rows) if rows else 6
+        for r in rows:
+            click.echo(f"    {r[0].ljust(w0)}  {r[1].ljust(w1)}  {r[2].rjust(6)}  {r[3].rjust(7)} Hz")
+        sp = d["style_pool"]
+        if sp:
+            click.echo(f"  style pool: {sp['keyframes']} keyframes")
+            for style, s in sp["styles"].items():
+                rules = ", ".join(f"{k} {v}" for k, v in sorted(s["rules"].items()))
+                speed = "-" if s["mean_speed_mps"] is None else f"{s['mean_speed_mps']:.2f} m/s"
+                pd = "-" if s["mean_pdms"] is None else f"{s['mean_pdms']:.3f}"
+                click.echo(f"    {style:<13} mean speed {speed:>10}  PDMS {pd}  ({rules})")
+        rep = d["other_metadata"].get("d3moe.convert_report")
+        if rep and rep.get("missing_images", "0") != "0":
+            click.echo(f"  missing images: {rep['missing_images']} (first: {rep.get('missing_examples', '')})")
+        rp = d["other_metadata"].get("d3moe.replay")
+        if rp:
+            click.echo(
+                "  replay: " + ", ".join(f"{k}={rp[k]}" for k in ("preset", "steps", "select", "scorer") if k in rp)
+            )
+        for a in d["attachments"]:
+            click.echo(f"  attachment: {a['name']} ({a['media_type']}, {human_bytes(a['bytes'])})")
+        for n in notes:
+            click.echo(f"  note: {n}")

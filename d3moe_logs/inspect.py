@@ -1,0 +1,87 @@
+"""What ``d3moe-logs info`` reports about a log, as plain data (the CLI formats it)."""
+
+from __future__ import annotations
+
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from d3moe_logs.contract import REPLAY_METADATA_NAME, STYLES, Schema, Topic
+from d3moe_logs.reader import LogReader
+from d3moe_logs.records import decode
+
+
+def describe(path: str | Path) -> dict[str, Any]:
+    """A JSON-ready description of one log: metadata, topics with counts and rates, keyframes, style pool."""
+    with LogReader(path) as r:
+        s = r.summary()
+        dur = s.duration_s
+        counts = {c.topic: c.count for c in s.channels}
+        topics = [
+            {
+                "topic": c.topic,
+                "schema": c.schema_name,
+                "encoding": c.message_encoding,
+                "count": c.count,
+                "rate_hz": round((c.count - 1) / dur, 3) if dur > 0 and c.count > 1 else None,
+            }
+            for c in s.channels
+        ]
+        meta = s.metadata
+        out: dict[str, Any] = {
+            "path": str(path),
+            "schema_version": meta.schema_version,
+            "source": str(meta.source),
+            "log_name": meta.log_name,
+            "map_location": meta.map_location,
+            "cameras": list(r.cameras),
+            "cameras_listed": list(meta.cameras),
+            "world_frame": meta.world_frame,
+            "ego_frame": meta.ego_frame,
+            "keyframe_hz": meta.keyframe_hz,
+            "tool_version": meta.tool_version,
+            "extra": meta.extra,
+            "start_ns": s.start_ns,
+            "end_ns": s.end_ns,
+            "duration_s": round(dur, 3),
+            "messages": s.message_count,
+            "keyframes": counts.get(Topic.EGO_STATE, 0),
+            "topics": topics,
+            "attachments": [{"name": n, "media_type": m, "bytes": b} for n, m, b in s.attachments],
+            "other_metadata": s.other_metadata,
+            "has_map": Topic.MAP in counts,
+            "has_agents": Topic.AGENTS in counts,
+            "replayed": REPLAY_METADATA_NAME in s.other_metadata,
+        }
+        out["style_pool"] = _style_pool_summary(r) if Topic.STYLE_POOL in counts else None
+        out["replayable"] = bool(r.cameras) and out["keyframes"] >= 4
+        return out
+
+
+def _style_pool_summary(r: LogReader) -> dict[str, Any]:
+    speeds: dict[str, list[float]] = {s.label: [] for s in STYLES}
+    rules: dict[str, Counter[str]] = {s.label: Counter() for s in STYLES}
+    pdms: dict[str, list[float]] = {s.label: [] for s in STYLES}
+    n = 0
+    for _, _, msg in r.iter_raw([Topic.STYLE_POOL]):
+        pool = decode(Schema.STYLE_POOL, msg.data)
+        n += 1
+        for t in pool.trajectories:
+            speeds[t.style.label].append(t.features.get("mean_speed_mps", float("nan")))
+            rules[t.style.label][t.rule] += 1
+            v = t.scores.get("pdms")
+            if v is not None:
+                pdms[t.style.label].append(v)
+    return {
+        "keyframes": n,
+        "styles": {
+            k: {
+                "mean_speed_mps": round(float(np.nanmean(speeds[k])), 3) if speeds[k] else None,
+                "mean_pdms": round(float(np.mean(pdms[k])), 4) if pdms[k] else None,
+                "rules": dict(rules[k]),
+            }
+            for k in speeds
+        },
+    }

@@ -1,0 +1,132 @@
+"""Contract frames and how a converter writes them: the part every converter shares.
+
+A converter maps its native records into :class:`ContractFrame` objects (pure), loads the sensor bytes
+(I/O), and hands both to :func:`write_frame` with a ``LogWriter``. The map is written once by
+:func:`write_map`. Everything a keyframe has lands at the same ``log_time``.
+"""
+
+from __future__ import annotations
+
+import struct
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from d3moe_logs import foxglove as fx
+from d3moe_logs import markers
+from d3moe_logs.contract import EGO_FRAME, WORLD_FRAME, Schema, Topic
+from d3moe_logs.geometry import matrix_to_quat_wxyz
+from d3moe_logs.maps import MapData
+from d3moe_logs.records import Agents, EgoState, StylePool
+from d3moe_logs.writer import LogWriter
+
+
+@dataclass(frozen=True, eq=False)
+class CameraFrame:
+    """One camera at one keyframe: where its bytes are, how it is calibrated and mounted."""
+
+    name: str
+    intrinsic: np.ndarray  # (3, 3) K, pixels
+    distortion: np.ndarray  # (5,) plumb-bob k1, k2, p1, p2, k3
+    ego_from_camera: np.ndarray  # (4, 4): optical frame (x right, y down, z forward) -> ego
+    source_path: str = ""  # where the source keeps the bytes (NAVSIM data_path, ROS topic)
+    data: bytes | None = None  # compressed image bytes, once loaded
+    image_format: str = "jpeg"
+    width: int = 0
+    height: int = 0
+
+
+@dataclass(frozen=True, eq=False)
+class ContractFrame:
+    """One keyframe in contract terms, without its style pool (that needs the future)."""
+
+    log_time_ns: int
+    ego: EgoState
+    agents: Agents | None
+    cameras: tuple[CameraFrame, ...] = ()
+    extra_transforms: tuple[fx.Transform, ...] = field(default_factory=tuple)  # e.g. ego -> lidar
+
+
+def transform_from_matrix(parent: str, child: str, parent_from_child: np.ndarray) -> fx.Transform:
+    m = np.asarray(parent_from_child, dtype=np.float64)
+    q = matrix_to_quat_wxyz(m[:3, :3])
+    t = m[:3, 3]
+    return fx.Transform(parent, child, (float(t[0]), float(t[1]), float(t[2])), (q[0], q[1], q[2], q[3]))
+
+
+def image_size(data: bytes) -> tuple[int, int]:
+    """(width, height) read from a JPEG's SOF marker or a PNG's IHDR, without decoding; (0, 0) if unknown."""
+    if data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) >= 24:
+        w, h = struct.unpack(">II", data[16:24])
+        return int(w), int(h)
+    if data[:2] != b"\xff\xd8":
+        return (0, 0)
+    i = 2
+    n = len(data)
+    while i + 9 < n:
+        if data[i] != 0xFF:
+            i += 1
+            continue
+        marker = data[i + 1]
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+            i += 2
+            continue
+        seg_len = struct.unpack(">H", data[i + 2 : i + 4])[0]
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+            h, w = struct.unpack(">HH", data[i + 5 : i + 9])
+            return int(w), int(h)
+        i += 2 + seg_len
+    return (0, 0)
+
+
+def write_map(w: LogWriter, m: MapData, log_time_ns: int, *, world_frame: str = WORLD_FRAME) -> None:
+    w.write_json(Topic.MAP, Schema.MAP, m, log_time_ns=log_time_ns)
+    w.write_proto(Topic.MARKERS_MAP, markers.map_update(m, log_time_ns, world_frame=world_frame), log_time_ns=log_time_ns)
+
+
+def write_frame(
+    w: LogWriter,
+    frame: ContractFrame,
+    *,
+    style_pool: StylePool | None = None,
+    world_frame: str = WORLD_FRAME,
+    ego_frame: str = EGO_FRAME,
+) -> int:
+    """Write every canonical message of one keyframe; returns how many camera images were written."""
+    t = frame.log_time_ns
+    ego = frame.ego
+    tfs = [fx.Transform(world_frame, ego_frame, ego.position_m, ego.rotation_wxyz)]
+    tfs += [transform_from_matrix(ego_frame, cam.name, cam.ego_from_camera) for cam in frame.cameras]
+    tfs += list(frame.extra_transforms)
+    w.write_proto(Topic.TF, fx.frame_transforms(t, tfs), log_time_ns=t)
+    w.write_proto(Topic.EGO_POSE, fx.pose_in_frame(t, world_frame, ego.position_m, ego.rotation_wxyz), log_time_ns=t)
+    w.write_json(Topic.EGO_STATE, Schema.EGO_STATE, ego, log_time_ns=t)
+    images = 0
+    for cam in frame.cameras:
+        w.write_proto(
+            Topic.camera_calibration(cam.name),
+            fx.camera_calibration(
+                t, cam.name, intrinsic=cam.intrinsic, distortion=cam.distortion, width=cam.width, height=cam.height
+            ),
+            log_time_ns=t,
+        )
+        if cam.data is not None:
+            w.write_proto(
+                Topic.camera_image(cam.name), fx.compressed_image(t, cam.name, cam.data, cam.image_format), log_time_ns=t
+            )
+            images += 1
+    if frame.agents is not None:
+        w.write_json(Topic.AGENTS, Schema.AGENTS, frame.agents, log_time_ns=t)
+        w.write_proto(Topic.MARKERS_AGENTS, markers.agents_update(frame.agents, ego_frame=ego_frame), log_time_ns=t)
+    if style_pool is not None:
+        w.write_json(Topic.STYLE_POOL, Schema.STYLE_POOL, style_pool, log_time_ns=t)
+        w.write_proto(
+            Topic.MARKERS_STYLE_POOL, markers.style_pool_update(style_pool, ego_frame=ego_frame), log_time_ns=t
+        )
+    return images
+
+
+def log_extent(frames: Sequence[ContractFrame]) -> tuple[float, float, float, float]:
+    xy = np.array([f.ego.position_m[:2] for f in frames]) if frames else np.zeros((1, 2))
+    return (float(xy[:, 0].min()), float(xy[:, 1].min()), float(xy[:, 0].max()), float(xy[:, 1].max()))

@@ -1,0 +1,99 @@
+"""``foxglove.SceneUpdate`` markers for viewers: agents as cubes, trajectories as line strips, the map."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from d3moe_logs import foxglove as fx
+from d3moe_logs.contract import EGO_FRAME, STYLE_COLORS_RGB, WORLD_FRAME, BoxColumn, Style
+from d3moe_logs.maps import MapData
+from d3moe_logs.records import Agents, PlannerCandidates, PlannerSelection, StylePool
+
+# Chrysler Pacifica, nuPlan's ego vehicle (nuplan-devkit vehicle_parameters.get_pacifica_parameters).
+EGO_LENGTH_M = 5.176
+EGO_WIDTH_M = 2.297
+EGO_REAR_AXLE_TO_CENTER_M = 1.461
+
+_CLASS_RGB = {
+    "vehicle": (90, 160, 255),
+    "pedestrian": (255, 120, 200),
+    "bicycle": (120, 230, 120),
+}
+_STATIC_RGB = (180, 180, 180)
+
+
+def agents_update(agents: Agents, *, ego_frame: str = EGO_FRAME) -> fx.SceneUpdate:
+    cubes = [
+        fx.cube(
+            (b[BoxColumn.X], b[BoxColumn.Y], b[BoxColumn.Z]),
+            (b[BoxColumn.LENGTH], b[BoxColumn.WIDTH], b[BoxColumn.HEIGHT]),
+            float(b[BoxColumn.YAW]),
+            _CLASS_RGB.get(name, _STATIC_RGB),
+        )
+        for b, name in zip(agents.boxes, agents.names)
+    ]
+    ego = fx.cube((EGO_REAR_AXLE_TO_CENTER_M, 0.0, 0.9), (EGO_LENGTH_M, EGO_WIDTH_M, 1.8), 0.0, (255, 255, 255), 0.8)
+    ents = [
+        fx.scene_entity(agents.timestamp_ns, ego_frame, "agents", cubes=cubes),
+        fx.scene_entity(agents.timestamp_ns, ego_frame, "ego", cubes=[ego]),
+    ]
+    return fx.scene_update(agents.timestamp_ns, ents)
+
+
+def _path(poses: np.ndarray) -> np.ndarray:
+    return np.concatenate([np.zeros((1, 2)), np.asarray(poses)[:, :2]])
+
+
+def style_pool_update(pool: StylePool, *, ego_frame: str = EGO_FRAME) -> fx.SceneUpdate:
+    ents = [
+        fx.scene_entity(
+            pool.timestamp_ns,
+            ego_frame,
+            f"style_pool/{t.style.label}",
+            lines=[fx.line_strip(_path(t.poses), STYLE_COLORS_RGB[t.style], 2.0, alpha=0.7)],
+            metadata={"style": t.style.label, "rule": t.rule},
+        )
+        for t in pool.trajectories
+    ]
+    return fx.scene_update(pool.timestamp_ns, ents)
+
+
+def planner_update(
+    candidates: PlannerCandidates, selection: PlannerSelection | None, *, ego_frame: str = EGO_FRAME
+) -> fx.SceneUpdate:
+    chosen = selection.style if selection is not None else None
+    ents = []
+    for c in candidates.candidates:
+        thick = 8.0 if c.style == chosen else 4.0
+        ents.append(
+            fx.scene_entity(
+                candidates.timestamp_ns,
+                ego_frame,
+                f"planner/{c.style.label}",
+                lines=[fx.line_strip(_path(c.poses), STYLE_COLORS_RGB[c.style], thick, z=0.1)],
+                metadata={"style": c.style.label, "selected": str(c.style == chosen).lower()},
+            )
+        )
+    return fx.scene_update(candidates.timestamp_ns, ents)
+
+
+def map_update(m: MapData, log_time_ns: int, *, world_frame: str = WORLD_FRAME) -> fx.SceneUpdate:
+    lines = []
+    for p in m.drivable:
+        ring = np.concatenate([p.exterior, p.exterior[:1]])
+        lines.append(fx.line_strip(ring, (200, 200, 200), 1.5, z=0.0, alpha=0.8))
+    for lane in m.lanes:
+        lines.append(fx.line_strip(lane.centerline, (255, 230, 120), 1.0, z=0.01, alpha=0.6))
+    for p in m.intersections:
+        ring = np.concatenate([p.exterior, p.exterior[:1]])
+        lines.append(fx.line_strip(ring, (140, 140, 255), 1.0, z=0.02, alpha=0.6))
+    ent = fx.scene_entity(log_time_ns, world_frame, "map", lines=lines)
+    return fx.scene_update(log_time_ns, [ent], replace_all=False)
+
+
+def style_of_entity(entity_id: str) -> Style | None:
+    tail = entity_id.rsplit("/", 1)[-1]
+    try:
+        return Style.parse(tail)
+    except ValueError:
+        return None

@@ -1,0 +1,297 @@
+"""``LogReader``: open a d3moe MCAP log, check it, and iterate its keyframes decoded.
+
+Refuses, with one error naming the file: a file that is not MCAP, a truncated one (no summary/footer, or a
+chunk whose CRC fails), one without the ``d3moe`` metadata record, and one of an unknown schema version.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+from mcap.exceptions import McapError
+from mcap.reader import SeekingReader
+from mcap.records import Channel, Message, Schema
+from mcap.records import Metadata as McapMetadata
+
+from d3moe_logs.contract import METADATA_NAME, Topic
+from d3moe_logs.contract import Schema as S
+from d3moe_logs.errors import ContractError, NotAD3moeLogError, TruncatedLogError
+from d3moe_logs.foxglove import Transform
+from d3moe_logs.maps import MapData
+from d3moe_logs.metadata import LogMetadata
+from d3moe_logs.records import Agents, EgoState, PlannerCandidates, PlannerSelection, StylePool, decode
+
+
+@dataclass(frozen=True, eq=False)
+class Keyframe:
+    """All keyframe messages that share one ``log_time``, decoded."""
+
+    index: int  # 0-based position among the log's keyframes
+    log_time_ns: int
+    ego: EgoState
+    agents: Agents | None = None
+    images: dict[str, bytes] = field(default_factory=dict)  # camera -> compressed image bytes (JPEG)
+    image_formats: dict[str, str] = field(default_factory=dict)
+    calibrations: dict[str, CameraCalibration] = field(default_factory=dict)
+    transforms: dict[str, Transform] = field(default_factory=dict)  # child frame -> parent_from_child
+    style_pool: StylePool | None = None
+    candidates: PlannerCandidates | None = None
+    selection: PlannerSelection | None = None
+
+    @property
+    def token(self) -> str:
+        return self.ego.token
+
+
+@dataclass(frozen=True)
+class ChannelSummary:
+    topic: str
+    schema_name: str
+    schema_encoding: str
+    message_encoding: str
+    count: int
+
+
+@dataclass(frozen=True)
+class LogSummary:
+    path: str
+    metadata: LogMetadata
+    other_metadata: dict[str, dict[str, str]]
+    channels: tuple[ChannelSummary, ...]
+    start_ns: int
+    end_ns: int
+    message_count: int
+    attachments: tuple[tuple[str, str, int], ...]  # (name, media_type, bytes)
+
+    @property
+    def duration_s(self) -> float:
+        return max(0, self.end_ns - self.start_ns) / 1e9
+
+
+def _transforms(data: bytes) -> dict[str, Transform]:
+    msg = FrameTransforms.FromString(data)
+    out = {}
+    for t in msg.transforms:
+        out[t.child_frame_id] = Transform(
+            t.parent_frame_id,
+            t.child_frame_id,
+            (t.translation.x, t.translation.y, t.translation.z),
+            (t.rotation.w, t.rotation.x, t.rotation.y, t.rotation.z),
+        )
+    return out
+
+
+class LogReader:
+    """A d3moe log opened for reading. Use as a context manager, or call ``close()``.
+
+    ``source`` is a path or a seekable binary stream. ``validate_crcs`` checks every chunk it reads.
+    """
+
+    def __init__(self, source: str | Path | IO[bytes], *, validate_crcs: bool = True) -> None:
+        self.name = str(source) if isinstance(source, (str, Path)) else getattr(source, "name", "<stream>")
+        self._own = isinstance(source, (str, Path))
+        if self._own:
+            try:
+                self._stream: IO[bytes] = open(source, "rb")  # noqa: SIM115 - closed in close()
+            except OSError as exc:
+                raise ContractError(f"{self.name}: cannot open ({exc.strerror})") from exc
+        else:
+            self._stream = source  # type: ignore[assignment]
+        try:
+            self._reader = SeekingReader(self._stream, validate_crcs=validate_crcs)
+            self._summary = self._reader.get_summary()
+        except (McapError, ValueError, OSError, EOFError) as exc:
+            self.close()
+            raise TruncatedLogError(f"{self.name}: not a readable MCAP file or truncated ({exc})") from exc
+        except Exception as exc:  # the mcap reader raises assorted errors on garbage input
+            self.close()
+            raise TruncatedLogError(f"{self.name}: not a readable MCAP file or truncated ({type(exc).__name__})") from exc
+        if self._summary is None:
+            self.close()
+            raise TruncatedLogError(f"{self.name}: MCAP file has no summary section (truncated or still being written)")
+        self._metadata_records = self._read_metadata()
+        if METADATA_NAME not in self._metadata_records:
+            self.close()
+            raise NotAD3moeLogError(f"{self.name}: not a d3moe log (no '{METADATA_NAME}' metadata record)")
+        try:
+            self.metadata = LogMetadata.from_record(self._metadata_records[METADATA_NAME], what=self.name)
+        except ContractError:
+            self.close()
+            raise
+
+    # -- plumbing --------------------------------------------------------------------------------
+    def __enter__(self) -> LogReader:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self._own and not self._stream.closed:
+            self._stream.close()
+
+    def _read_metadata(self) -> dict[str, dict[str, str]]:
+        out: dict[str, dict[str, str]] = {}
+        try:
+            for rec in self._reader.iter_metadata():
+                out[rec.name] = dict(rec.metadata)
+        except (McapError, ValueError, EOFError) as exc:
+            raise TruncatedLogError(f"{self.name}: cannot read metadata ({exc})") from exc
+        return out
+
+    @property
+    def metadata_records(self) -> dict[str, dict[str, str]]:
+        return dict(self._metadata_records)
+
+    @property
+    def topics(self) -> set[str]:
+        assert self._summary is not None
+        return {c.topic for c in self._summary.channels.values()}
+
+    @property
+    def cameras(self) -> tuple[str, ...]:
+        return tuple(c for c in self.metadata.cameras if Topic.camera_image(c) in self.topics)
+
+    def summary(self) -> LogSummary:
+        s = self._summary
+        assert s is not None
+        counts = dict(s.statistics.channel_message_counts) if s.statistics else {}
+        chans = []
+        for cid, ch in sorted(s.channels.items()):
+            sch = s.schemas.get(ch.schema_id)
+            chans.append(
+                ChannelSummary(
+                    topic=ch.topic,
+                    schema_name=sch.name if sch else "",
+                    schema_encoding=sch.encoding if sch else "",
+                    message_encoding=ch.message_encoding,
+                    count=int(counts.get(cid, 0)),
+                )
+            )
+        stats = s.statistics
+        atts = tuple((a.name, a.media_type, int(a.data_size)) for a in s.attachment_indexes)
+        return LogSummary(
+            path=self.name,
+            metadata=self.metadata,
+            other_metadata={k: v for k, v in self._metadata_records.items() if k != METADATA_NAME},
+            channels=tuple(chans),
+            start_ns=int(stats.message_start_time) if stats else 0,
+            end_ns=int(stats.message_end_time) if stats else 0,
+            message_count=int(stats.message_count) if stats else 0,
+            attachments=atts,
+        )
+
+    def iter_raw(
+        self, topics: Iterable[str] | None = None, *, start_ns: int | None = None, end_ns: int | None = None
+    ) -> Iterator[tuple[Schema | None, Channel, Message]]:
+        """Undecoded (schema, channel, message) tuples in log-time order."""
+        try:
+            yield from self._reader.iter_messages(
+                topics=list(topics) if topics is not None else None, start_time=start_ns, end_time=end_ns
+            )
+        except (McapError, ValueError, EOFError) as exc:
+            raise TruncatedLogError(f"{self.name}: truncated or corrupt chunk ({exc})") from exc
+
+    def iter_metadata_records(self) -> Iterator[McapMetadata]:
+        yield from self._reader.iter_metadata()
+
+    def iter_attachments(self) -> Iterator[Any]:
+        yield from self._reader.iter_attachments()
+
+    # -- decoded views ---------------------------------------------------------------------------
+    def map(self) -> MapData | None:
+        if Topic.MAP not in self.topics:
+            return None
+        for _, _, msg in self.iter_raw([Topic.MAP]):
+            return decode(S.MAP, msg.data)  # type: ignore[no-any-return]
+        return None
+
+    def keyframe_times(self) -> list[int]:
+        """log_time of every keyframe (every ``/d3moe/ego/state`` message)."""
+        return [m.log_time for _, _, m in self.iter_raw([Topic.EGO_STATE])]
+
+    def iter_keyframes(
+        self,
+        *,
+        start_ns: int | None = None,
+        end_ns: int | None = None,
+        images: bool = True,
+        cameras: Iterable[str] | None = None,
+    ) -> Iterator[Keyframe]:
+        """Keyframes in time order, each with every keyframe topic decoded. ``end_ns`` is exclusive."""
+        cams = tuple(cameras) if cameras is not None else self.cameras
+        topics = [
+            Topic.EGO_STATE,
+            Topic.AGENTS,
+            Topic.TF,
+            Topic.STYLE_POOL,
+            Topic.PLANNER_CANDIDATES,
+            Topic.PLANNER_SELECTED,
+        ]
+        topics += [Topic.camera_calibration(c) for c in cams]
+        if images:
+            topics += [Topic.camera_image(c) for c in cams]
+        topics = [t for t in topics if t in self.topics]
+        index = 0
+        if start_ns is not None:
+            index = sum(1 for t in self.keyframe_times() if t < start_ns)
+        group: list[tuple[Channel, Message]] = []
+        current: int | None = None
+        for _, ch, msg in self.iter_raw(topics, start_ns=start_ns, end_ns=end_ns):
+            if current is not None and msg.log_time != current:
+                kf = self._keyframe(index, current, group)
+                if kf is not None:
+                    yield kf
+                    index += 1
+                group = []
+            current = msg.log_time
+            group.append((ch, msg))
+        if current is not None:
+            kf = self._keyframe(index, current, group)
+            if kf is not None:
+                yield kf
+
+    def _keyframe(self, index: int, log_time: int, group: list[tuple[Channel, Message]]) -> Keyframe | None:
+        fields: dict[str, Any] = {"images": {}, "image_formats": {}, "calibrations": {}, "transforms": {}}
+        ego = None
+        for ch, msg in group:
+            t = ch.topic
+            if t == Topic.EGO_STATE:
+                ego = decode(S.EGO_STATE, msg.data)
+            elif t == Topic.AGENTS:
+                fields["agents"] = decode(S.AGENTS, msg.data)
+            elif t == Topic.STYLE_POOL:
+                fields["style_pool"] = decode(S.STYLE_POOL, msg.data)
+            elif t == Topic.PLANNER_CANDIDATES:
+                fields["candidates"] = decode(S.PLANNER_CANDIDATES, msg.data)
+            elif t == Topic.PLANNER_SELECTED:
+                fields["selection"] = decode(S.PLANNER_SELECTION, msg.data)
+            elif t == Topic.TF:
+                fields["transforms"].update(_transforms(msg.data))
+            elif t.endswith("/calibration"):
+                cal = CameraCalibration.FromString(msg.data)
+                fields["calibrations"][cal.frame_id or t.split("/")[3]] = cal
+            else:
+                cam = Topic.camera_of(t)
+                if cam is not None:
+                    img = CompressedImage.FromString(msg.data)
+                    fields["images"][cam] = img.data
+                    fields["image_formats"][cam] = img.format
+        if ego is None:
+            return None
+        return Keyframe(index=index, log_time_ns=log_time, ego=ego, **fields)
+
+
+def read_json_metadata(value: str) -> Any:
+    """Decode a metadata value written by ``metadata.json_record``."""
+    try:
+        return json.loads(value)
+    except ValueError:
+        return value

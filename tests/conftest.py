@@ -1,0 +1,103 @@
+"""Factory fixtures: tiny NAVSIM-layout data made by hand (independent of the synthetic world)."""
+
+from __future__ import annotations
+
+import pickle
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import pytest
+
+from d3moe_logs.geometry import yaw_to_quat_wxyz
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+FOREIGN = SHARED / "data" / "foreign"
+
+# A forward-looking optical frame in the lidar frame: camera z forward = lidar x, camera x right = -lidar y,
+# camera y down = -lidar z.
+OPTICAL_IN_LIDAR = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+
+
+def tiny_jpeg(seed: int, w: int = 64, h: int = 36) -> bytes:
+    rng = np.random.default_rng(seed)
+    img = rng.integers(0, 255, size=(h, w, 3), dtype=np.uint8)
+    ok, buf = cv2.imencode(".jpg", img)
+    assert ok
+    return bytes(buf)
+
+
+def navsim_frame(i: int, *, log_name: str = "log-a", speed: float = 8.0, yaw_rate: float = 0.0, anns: bool = True,
+                 cameras: tuple[str, ...] = ("CAM_F0", "CAM_L0")) -> dict[str, Any]:
+    """One OpenScene-style frame dict for a car moving on an arc at ``speed``."""
+    t = i * 0.5
+    heading = yaw_rate * t
+    if abs(yaw_rate) < 1e-9:
+        x, y = speed * t, 0.0
+    else:
+        r = speed / yaw_rate
+        x, y = r * np.sin(heading), r * (1 - np.cos(heading))
+    token = f"{log_name}-{i:04d}"
+    cams = {}
+    for j, cam in enumerate(cameras):
+        cams[cam] = {
+            "data_path": f"{log_name}/{cam}/{token}.jpg",
+            "sensor2lidar_rotation": OPTICAL_IN_LIDAR @ np.eye(3) if j == 0 else OPTICAL_IN_LIDAR,
+            "sensor2lidar_translation": np.array([0.5 + j, 0.1 * j, -0.3]),
+            "cam_intrinsic": np.array([[50.0, 0, 32.0], [0, 50.0, 18.0], [0, 0, 1]]),
+            "distortion": np.array([-0.3, 0.1, 0.0, 0.0, 0.0]),
+        }
+    frame: dict[str, Any] = {
+        "token": token,
+        "frame_idx": i,
+        "timestamp": 1_600_000_000_000_000 + i * 500_000,
+        "log_name": log_name,
+        "log_token": log_name,
+        "scene_token": f"{log_name}-scene",
+        "map_location": "us-nv-las-vegas-strip",
+        "roadblock_ids": ["rb1"],
+        "traffic_lights": [],
+        "lidar_path": f"{log_name}/MergedPointCloud/{token}.pcd",
+        "lidar2ego_translation": np.array([1.5, 0.0, 1.9]),
+        "lidar2ego_rotation": np.array([1.0, 0.0, 0.0, 0.0]),
+        "ego2global_translation": np.array([1000.0 + x, 2000.0 + y, 0.5]),
+        "ego2global_rotation": yaw_to_quat_wxyz(heading + 0.3 * 0) ,
+        "ego_dynamic_state": [speed, 0.0, 0.0, 0.0],
+        "driving_command": np.array([0, 1, 0, 0]),
+        "cams": cams,
+    }
+    if anns:
+        frame["anns"] = {
+            "gt_boxes": np.array([[20.0 - speed * t * 0.0, 0.0, 0.8, 4.5, 1.9, 1.6, 0.0], [5.0, 4.0, 0.8, 0.6, 0.6, 1.7, 0.0]]),
+            "gt_names": np.array(["vehicle", "pedestrian"]),
+            "gt_velocity_3d": np.array([[speed, 0.0, 0.0], [0.0, 0.0, 0.0]]),
+            "instance_tokens": ["i1", "i2"],
+            "track_tokens": ["t1", "t2"],
+        }
+    return frame
+
+
+@pytest.fixture
+def make_navsim_root(tmp_path: Path) -> Callable[..., Path]:
+    """``make_navsim_root(logs={"log-a": 12}, split="mini", missing=set(), anns=True)`` -> ROOT."""
+
+    def make(logs: dict[str, int] | None = None, *, split: str = "mini", missing: set[str] = frozenset(),  # type: ignore[assignment]
+             anns: bool = True, cameras: tuple[str, ...] = ("CAM_F0", "CAM_L0")) -> Path:
+        root = tmp_path / "navsim"
+        for log_name, n in (logs or {"log-a": 12}).items():
+            frames = [navsim_frame(i, log_name=log_name, anns=anns, cameras=cameras) for i in range(n)]
+            pkl = root / "navsim_logs" / split / f"{log_name}.pkl"
+            pkl.parent.mkdir(parents=True, exist_ok=True)
+            pkl.write_bytes(pickle.dumps(frames))
+            for f in frames:
+                for cam, c in f["cams"].items():
+                    if c["data_path"] in missing:
+                        continue
+                    p = root / "sensor_blobs" / split / c["data_path"]
+                    p.parent.mkdir(parents=True, exist_ok=True)
+                    p.write_bytes(tiny_jpeg(hash(c["data_path"]) % 1000))
+        return root
+
+    return make

@@ -194,7 +194,7 @@ class LogReader:
         """Undecoded (schema, channel, message) tuples in log-time order."""
         try:
             yield from self._reader.iter_messages(
-                topics=list(topics) if topics is not None else None, start_time=start_ns, end_time=end_ns
+                topics=list(topics) if topics is not None else None, starting_at=start_ns, ending_before=end_ns
             )
         except (McapError, ValueError, EOFError) as exc:
             raise TruncatedLogError(f"{self.name}: truncated or corrupt chunk ({exc})") from exc

@@ -1,0 +1,221 @@
+"""Contract round trips: records through JSON bytes, and whole logs through LogWriter/LogReader."""
+
+from __future__ import annotations
+
+import io
+import json
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+
+from d3moe_logs.contract import SCHEMA_VERSION, Schema, Source, Style, Topic
+from d3moe_logs.errors import ContractError, NotAD3moeLogError, SchemaVersionError, TruncatedLogError
+from d3moe_logs.geometry import (
+    global_to_local_se2,
+    local_to_global_se2,
+    matrix_to_quat_wxyz,
+    quat_wxyz_to_matrix,
+    quat_wxyz_yaw,
+    wrap_angle,
+    yaw_to_quat_wxyz,
+)
+from d3moe_logs.logbuild import ContractFrame, image_size, write_frame
+from d3moe_logs.maps import Lane, MapData, Polygon
+from d3moe_logs.metadata import LogMetadata
+from d3moe_logs.reader import LogReader
+from d3moe_logs.records import (
+    Agents,
+    EgoState,
+    PlannerCandidate,
+    PlannerCandidates,
+    PlannerSelection,
+    StylePool,
+    StyleTrajectory,
+    decode,
+    encode,
+)
+from d3moe_logs.schemas import JSON_SCHEMAS
+from d3moe_logs.writer import LogWriter
+
+finite = st.floats(-1e4, 1e4, allow_nan=False, allow_infinity=False)
+poses_st = arrays(np.float64, (8, 3), elements=finite)
+
+
+@st.composite
+def ego_states(draw: st.DrawFn) -> EgoState:
+    q = np.array(draw(st.tuples(finite, finite, finite, finite)))
+    if np.linalg.norm(q) < 1e-3:
+        q = np.array([1.0, 0, 0, 0])
+    q = q / np.linalg.norm(q)
+    cmd = [0, 0, 0, 0]
+    cmd[draw(st.integers(0, 3))] = 1
+    return EgoState(
+        token=draw(st.text(min_size=1, max_size=20)),
+        timestamp_ns=draw(st.integers(0, 2**62)),
+        position_m=draw(st.tuples(finite, finite, finite)),
+        rotation_wxyz=tuple(q),  # type: ignore[arg-type]
+        heading_rad=draw(st.floats(-3.14, 3.14)),
+        velocity_mps=draw(st.tuples(finite, finite)),
+        acceleration_mps2=draw(st.tuples(finite, finite)),
+        driving_command=tuple(cmd),  # type: ignore[arg-type]
+        scene_token=draw(st.text(max_size=10)),
+    )
+
+
+@given(ego_states())
+def test_ego_state_round_trip(ego: EgoState) -> None:
+    back = decode(Schema.EGO_STATE, encode(ego))
+    assert back.to_dict() == ego.to_dict()
+
+
+@given(st.integers(0, 6).flatmap(lambda n: st.tuples(arrays(np.float64, (n, 7), elements=finite), arrays(np.float64, (n, 3), elements=finite), st.lists(st.sampled_from(["vehicle", "pedestrian", "barrier"]), min_size=n, max_size=n))))
+def test_agents_round_trip(data: tuple[np.ndarray, np.ndarray, list[str]]) -> None:
+    boxes, vel, names = data
+    a = Agents(5, boxes, tuple(names), vel, tuple(f"t{i}" for i in range(len(names))))
+    b = decode(Schema.AGENTS, encode(a))
+    np.testing.assert_array_equal(b.boxes, a.boxes)
+    np.testing.assert_array_equal(b.velocities_mps, a.velocities_mps)
+    assert b.names == a.names and b.track_ids == a.track_ids
+
+
+@given(poses_st, poses_st, poses_st, st.floats(0, 1))
+def test_style_pool_round_trip(a: np.ndarray, n: np.ndarray, c: np.ndarray, score: float) -> None:
+    trajs = [
+        StyleTrajectory(Style.CONSERVATIVE, c, {"mean_speed_mps": 1.0}, "gap_keep", {"scale": 0.7}, {"pdms": score, "dac": None}),
+        StyleTrajectory(Style.AGGRESSIVE, a, {"mean_speed_mps": 3.0}, "speed_scale", {"scale": 1.2}, {"pdms": score}),
+        StyleTrajectory(Style.NORMAL, n, {"mean_speed_mps": 2.0}, "logged"),
+    ]
+    pool = StylePool(7, "tok", tuple(trajs))  # type: ignore[arg-type]
+    assert [t.style for t in pool.trajectories] == list(Style)  # ordered by style whatever the input order
+    back = decode(Schema.STYLE_POOL, encode(pool))
+    np.testing.assert_array_equal(back.poses(), pool.poses())
+    assert back[Style.CONSERVATIVE].scores == {"pdms": score, "dac": None}
+    assert back[Style.AGGRESSIVE].params == {"scale": 1.2}
+
+
+def _candidates(t: int = 9) -> PlannerCandidates:
+    cands = tuple(
+        PlannerCandidate(s, np.full((8, 3), float(s)), np.full(5, 0.2), np.array([0.1, 0.8, 0.1]), 2, 1, {"pdms": 0.5 + 0.1 * s})
+        for s in Style
+    )
+    return PlannerCandidates(t, "tok", cands, 2, 12.5, "causal", (1, 2))  # type: ignore[arg-type]
+
+
+def test_planner_records_round_trip() -> None:
+    pc = _candidates()
+    back = decode(Schema.PLANNER_CANDIDATES, encode(pc))
+    assert back.forced_experts == (1, 2) and back.steps == 2 and back.scorer == "causal"
+    np.testing.assert_array_equal(back.poses(), pc.poses())
+    sel = PlannerSelection(9, "tok", "instruction", "hurry", Style.AGGRESSIVE, np.ones((8, 3)), None, "asked to hurry")
+    sb = decode(Schema.PLANNER_SELECTION, encode(sel))
+    assert sb.style is Style.AGGRESSIVE and sb.score is None and sb.reason == "asked to hurry"
+
+
+def test_nan_is_refused_and_none_is_kept() -> None:
+    traj = StyleTrajectory(Style.NORMAL, np.zeros((8, 3)), {}, "logged", scores={"dac": float("nan")})
+    d = traj.to_dict()
+    assert d["scores"]["dac"] is None  # NaN (absent) becomes null, never 1 or NaN
+    with pytest.raises(ContractError):
+        decode(Schema.STYLE_POOL, b'{"timestamp": 1, "token": "x", "styles": []}')
+
+
+def test_every_schema_is_valid_json_schema_text() -> None:
+    for name, schema in JSON_SCHEMAS.items():
+        assert schema["title"] == name
+        json.dumps(schema)
+
+
+@settings(max_examples=50)
+@given(st.floats(-20, 20), st.tuples(finite, finite, st.floats(-3.1, 3.1)), arrays(np.float64, (5, 3), elements=st.floats(-100, 100)))
+def test_se2_round_trip(_: float, origin: tuple[float, float, float], poses: np.ndarray) -> None:
+    o = np.array(origin)
+    back = local_to_global_se2(o, global_to_local_se2(o, poses))
+    np.testing.assert_allclose(back[:, :2], poses[:, :2], atol=1e-6)
+    np.testing.assert_allclose(wrap_angle(back[:, 2] - poses[:, 2]), 0, atol=1e-9)
+
+
+@given(st.floats(-3.1, 3.1))
+def test_quaternion_yaw(yaw: float) -> None:
+    q = yaw_to_quat_wxyz(yaw)
+    assert quat_wxyz_yaw(q) == pytest.approx(yaw, abs=1e-9)
+    np.testing.assert_allclose(matrix_to_quat_wxyz(quat_wxyz_to_matrix(q)), q, atol=1e-9)
+
+
+def _meta() -> LogMetadata:
+    return LogMetadata(source=Source.SYNTH, log_name="unit", cameras=())
+
+
+def _ego(i: int) -> EgoState:
+    return EgoState(f"k{i}", i * 500_000_000, (i * 4.0, 0.0, 0.0), (1.0, 0, 0, 0), 0.0, (8.0, 0.0), (0.0, 0.0), (0, 1, 0, 0))
+
+
+def _write_log(target: io.BytesIO | str, n: int = 5) -> None:
+    m = MapData(drivable=(Polygon(np.array([[0, -5], [100, -5], [100, 5], [0, 5.0]])),), lanes=(Lane("l0", np.array([[0, 0], [100, 0.0]])),))
+    with LogWriter(target, metadata=_meta()) as w:
+        from d3moe_logs.logbuild import write_map
+
+        write_map(w, m, 0)
+        for i in range(n):
+            write_frame(w, ContractFrame(i * 500_000_000, _ego(i), Agents.empty(i * 500_000_000)))
+
+
+def test_log_round_trip_in_memory() -> None:
+    buf = io.BytesIO()
+    _write_log(buf)
+    buf.seek(0)
+    with LogReader(buf) as r:
+        assert r.metadata.log_name == "unit" and r.metadata.schema_version == SCHEMA_VERSION
+        kfs = list(r.iter_keyframes())
+        assert [k.token for k in kfs] == [f"k{i}" for i in range(5)]
+        assert [k.index for k in kfs] == list(range(5))
+        assert kfs[2].ego.position_m == (8.0, 0.0, 0.0)
+        assert kfs[0].transforms["ego"].parent == "world"
+        m = r.map()
+        assert m is not None and m.lanes[0].id == "l0"
+        # time filter: [1.0 s, 2.0 s) holds keyframes 2 and 3, indices kept
+        sub = list(r.iter_keyframes(start_ns=1_000_000_000, end_ns=2_000_000_000))
+        assert [k.index for k in sub] == [2, 3]
+        counts = {c.topic: c.count for c in r.summary().channels}
+        assert counts[Topic.EGO_STATE] == 5 and counts[Topic.MAP] == 1
+
+
+def test_writer_leaves_no_file_on_error(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    target = tmp_path / "x.mcap"
+    with pytest.raises(RuntimeError), LogWriter(target, metadata=_meta()) as w:
+        write_frame(w, ContractFrame(0, _ego(0), None))
+        raise RuntimeError("crash mid-write")
+    assert not target.exists()
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_reader_refuses_bad_files(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    good = tmp_path / "good.mcap"
+    _write_log(str(good))
+    data = good.read_bytes()
+    (tmp_path / "trunc.mcap").write_bytes(data[: len(data) // 2])
+    with pytest.raises(TruncatedLogError, match="trunc.mcap"):
+        LogReader(tmp_path / "trunc.mcap")
+    (tmp_path / "junk.mcap").write_bytes(b"hello world, not mcap" * 10)
+    with pytest.raises(TruncatedLogError, match="junk.mcap"):
+        LogReader(tmp_path / "junk.mcap")
+    # an MCAP file without our metadata record
+    plain = tmp_path / "plain.mcap"
+    with LogWriter(str(plain), metadata=None) as w:
+        w.write(w.json_channel(Topic.EGO_STATE, Schema.EGO_STATE), encode(_ego(0)), log_time_ns=0)
+    with pytest.raises(NotAD3moeLogError, match="plain.mcap"):
+        LogReader(plain)
+    future = tmp_path / "future.mcap"
+    with LogWriter(str(future), metadata=LogMetadata(source=Source.SYNTH, log_name="f", schema_version=99)) as w:
+        pass
+    with pytest.raises(SchemaVersionError, match="schema_version 99"):
+        LogReader(future)
+
+
+def test_image_size_reads_jpeg_header() -> None:
+    from conftest import tiny_jpeg
+
+    assert image_size(tiny_jpeg(0, 64, 36)) == (64, 36)
+    assert image_size(b"not an image") == (0, 0)

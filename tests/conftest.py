@@ -92,7 +92,7 @@ def make_navsim_root(tmp_path: Path) -> Callable[..., Path]:
             pkl.parent.mkdir(parents=True, exist_ok=True)
             pkl.write_bytes(pickle.dumps(frames))
             for f in frames:
-                for cam, c in f["cams"].items():
+                for c in f["cams"].values():
                     if c["data_path"] in missing:
                         continue
                     p = root / "sensor_blobs" / split / c["data_path"]

@@ -224,8 +224,13 @@ class LogReader:
         end_ns: int | None = None,
         images: bool = True,
         cameras: Iterable[str] | None = None,
+        first_index: int | None = None,
     ) -> Iterator[Keyframe]:
-        """Keyframes in time order, each with every keyframe topic decoded. ``end_ns`` is exclusive."""
+        """Keyframes in time order, each with every keyframe topic decoded. ``end_ns`` is exclusive.
+
+        ``first_index`` is the index of the first keyframe at or after ``start_ns`` when the caller knows it
+        (saves a scan of the log for random access).
+        """
         cams = tuple(cameras) if cameras is not None else self.cameras
         topics = [
             Topic.EGO_STATE,
@@ -239,8 +244,8 @@ class LogReader:
         if images:
             topics += [Topic.camera_image(c) for c in cams]
         topics = [t for t in topics if t in self.topics]
-        index = 0
-        if start_ns is not None:
+        index = 0 if first_index is None else first_index
+        if start_ns is not None and first_index is None:
             index = sum(1 for t in self.keyframe_times() if t < start_ns)
         group: list[tuple[Channel, Message]] = []
         current: int | None = None

@@ -238,17 +238,25 @@ class PlannerCandidate:
     lateral_expert: int  # the expert that ran (top-1, or forced)
     longitudinal_expert: int
     scores: ScoreDict = field(default_factory=dict)
+    # The kinematic routing label of this keyframe's style-pool trajectory under the checkpoint's routing
+    # statistics, when the log has a style pool: what the router should have chosen.
+    label_lateral: int | None = None
+    label_longitudinal: int | None = None
 
     def to_dict(self) -> dict[str, Any]:
+        routing: dict[str, Any] = {
+            "lateral_probs": np.asarray(self.lateral_probs, dtype=np.float64).tolist(),
+            "longitudinal_probs": np.asarray(self.longitudinal_probs, dtype=np.float64).tolist(),
+            "lateral_expert": int(self.lateral_expert),
+            "longitudinal_expert": int(self.longitudinal_expert),
+        }
+        if self.label_lateral is not None and self.label_longitudinal is not None:
+            routing["label_lateral"] = int(self.label_lateral)
+            routing["label_longitudinal"] = int(self.label_longitudinal)
         return {
             "style": self.style.label,
             "poses": np.asarray(self.poses, dtype=np.float64).tolist(),
-            "routing": {
-                "lateral_probs": np.asarray(self.lateral_probs, dtype=np.float64).tolist(),
-                "longitudinal_probs": np.asarray(self.longitudinal_probs, dtype=np.float64).tolist(),
-                "lateral_expert": int(self.lateral_expert),
-                "longitudinal_expert": int(self.longitudinal_expert),
-            },
+            "routing": routing,
             "scores": _scores_out(self.scores),
         }
 
@@ -263,6 +271,8 @@ class PlannerCandidate:
             lateral_expert=int(r["lateral_expert"]),
             longitudinal_expert=int(r["longitudinal_expert"]),
             scores=_scores_in(d.get("scores", {})),
+            label_lateral=None if r.get("label_lateral") is None else int(r["label_lateral"]),
+            label_longitudinal=None if r.get("label_longitudinal") is None else int(r["label_longitudinal"]),
         )
 
 

@@ -162,6 +162,8 @@ _CANDIDATE = {
                 "longitudinal_probs": {**_vec(3, "router softmax over " + ", ".join(LONGITUDINAL_CLASSES))},
                 "lateral_expert": {"type": "integer", "minimum": 0, "maximum": 4},
                 "longitudinal_expert": {"type": "integer", "minimum": 0, "maximum": 2},
+                "label_lateral": {"type": "integer", "description": "kinematic label of the style-pool trajectory"},
+                "label_longitudinal": {"type": "integer", "description": "kinematic label of the style-pool trajectory"},
             },
             "required": ["lateral_probs", "longitudinal_probs", "lateral_expert", "longitudinal_expert"],
         },

@@ -1,0 +1,101 @@
+"""``d3moe-logs replay``: run the planner over logs and write its output back into MCAP."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from d3moe_logs.cli._common import expand_logs, progress
+from d3moe_logs.errors import ConfigError
+
+
+def parse_force(value: str | None) -> tuple[int, int] | None:
+    if value is None:
+        return None
+    try:
+        lat, lon = (int(v) for v in value.split(","))
+    except ValueError:
+        raise click.BadParameter(f"{value!r}: expected LAT,LON such as 2,1") from None
+    if not (0 <= lat < 5 and 0 <= lon < 3):
+        raise click.BadParameter(f"{value!r}: lateral expert must be 0..4 and longitudinal 0..2")
+    return lat, lon
+
+
+def output_paths(inputs: list[Path], out: Path) -> list[Path]:
+    if out.suffix == ".mcap":
+        if len(inputs) != 1:
+            raise ConfigError(f"-o {out}: give a folder when replaying {len(inputs)} logs")
+        return [out]
+    return [out / f"{p.stem}.replay.mcap" for p in inputs]
+
+
+@click.command()
+@click.argument("logs", nargs=-1, required=True, type=click.Path())
+@click.option("--checkpoint", default="builtin", show_default=True, help="Checkpoint folder, or 'builtin' (the shipped tiny planner).")
+@click.option("-o", "--out", required=True, type=click.Path(), help="Output .mcap (one input) or folder (<name>.replay.mcap).")
+@click.option("--steps", default=2, show_default=True, type=click.IntRange(1, 50), help="DDIM denoising steps.")
+@click.option("--select", "select", default="score", show_default=True, help="score | style:NAME | instruction:\"TEXT\".")
+@click.option("--scorer", type=click.Choice(["causal", "oracle"]), default="causal", show_default=True,
+              help="causal: current frame only (deployable); oracle: logged agent futures (Best-of-Three).")
+@click.option("--force-experts", default=None, help="LAT,LON: run this expert pair for every row (fixed-pair experiment).")
+@click.option("--device", default="cpu", show_default=True, help="cpu, cuda, cuda:1, ...")
+@click.option("--batch", default=16, show_default=True, type=click.IntRange(1, 4096), help="Keyframes per planner call.")
+@click.option("--seed", default=0, show_default=True, type=int, help="Diffusion noise seed.")
+@click.option("--recover", is_flag=True, help="Replay what can be read of a damaged/truncated input and say where it stopped.")
+def replay(
+    logs: tuple[str, ...],
+    checkpoint: str,
+    out: str,
+    steps: int,
+    select: str,
+    scorer: str,
+    force_experts: str | None,
+    device: str,
+    batch: int,
+    seed: int,
+    recover: bool,
+) -> None:
+    """Plan every keyframe with the D3-MoE planner; write candidates, routing, scores and the selection.
+
+    The output holds everything of the input, byte for byte, plus the /d3moe/planner/* channels.
+
+    \b
+    Example:
+      d3moe-logs replay logs/ -o replays/ --select "instruction:I'm late, hurry"
+      d3moe-logs replay logs/a.mcap -o a.replay.mcap --scorer oracle --steps 2
+    """
+    from d3moe_model.planner import TorchPlanner, resolve_checkpoint
+
+    from d3moe_logs import __version__
+    from d3moe_logs.replay import ReplayOptions, replay_log
+    from d3moe_logs.selection import SelectionRule
+
+    rule = SelectionRule.parse(select)
+    if rule.understood is not None:
+        u = rule.understood
+        click.echo(f"instruction understood as: {u.understood} -> {u.style.label}" + ("" if u.matched else " (fallback)"))
+    options = ReplayOptions(steps=steps, select=rule, scorer=scorer, force_experts=parse_force(force_experts), batch=batch, seed=seed, recover=recover)
+    inputs = expand_logs(logs)
+    outputs = output_paths(inputs, Path(out))
+    ckpt = resolve_checkpoint(checkpoint)
+    if checkpoint == "builtin":
+        click.echo(f"using the built-in checkpoint ({ckpt})")
+    planner = TorchPlanner.from_checkpoint(ckpt, device=device)
+    meta = {**planner.replay_metadata(), "tool_version": __version__, "device": device}
+    for src, dst in zip(inputs, outputs):
+        bar = progress(None, src.name, "kf")
+        try:
+            rep = replay_log(src, dst, planner, options, replay_metadata=meta, progress=bar.update)
+        finally:
+            bar.close()
+        skipped = sum(rep.skipped.values())
+        click.echo(
+            f"{dst}: {rep.planned}/{rep.keyframes} keyframes planned in {rep.total_seconds:.1f} s "
+            f"({rep.keyframes_per_s:.1f} keyframes/s; planner {1000 * rep.plan_seconds / max(rep.planned, 1):.1f} ms/keyframe)"
+        )
+        if skipped:
+            click.echo("  skipped: " + "; ".join(f"{n} {why}" for why, n in rep.skipped.most_common()))
+        if rep.recovered_until_ns is not None:
+            click.echo(f"  input was damaged: replayed what could be read, up to log_time {rep.recovered_until_ns} ns")
+        click.echo("  selected: " + ", ".join(f"{k} {v}" for k, v in sorted(rep.selected.items())))

@@ -1,0 +1,213 @@
+"""The keyframe index over many MCAP logs, and a sample source for training (torch-free).
+
+An eligible keyframe has ``HISTORY_FRAMES - 1`` keyframes before it (spaced without a gap), the cameras
+the planner needs, and (for training) a style pool. The index keeps the small per-keyframe records
+(ego states, style pools, agents) in memory and reads images on demand, so a worker process holds only
+open file handles. ``McapKeyframeSource.sample(i)`` returns numpy arrays in the layout the torch
+``Dataset`` in ``d3moe_model.data`` expects.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import Counter
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from d3moe_logs.contract import HISTORY_FRAMES, KEYFRAME_HZ, STYLES, Schema, Style, Topic
+from d3moe_logs.errors import D3moeError
+from d3moe_logs.features import command_feature, decode_image, ego_history_features
+from d3moe_logs.reader import LogReader
+from d3moe_logs.records import Agents, EgoState, StylePool, decode
+
+log = logging.getLogger(__name__)
+
+# A keyframe spacing more than this many periods breaks the history (NAVSIM frame gaps are kept as they are).
+MAX_GAP_PERIODS = 1.5
+
+
+@dataclass
+class LogKeyframes:
+    """The small records of one log, all keyframes, in time order."""
+
+    path: Path
+    times_ns: list[int]
+    egos: list[EgoState]
+    agents: list[Agents | None]
+    pools: list[StylePool | None]
+    cameras: tuple[str, ...]
+    has_images: list[set[str]]
+    keyframe_hz: float = KEYFRAME_HZ
+
+    @classmethod
+    def read(cls, path: str | Path) -> LogKeyframes:
+        p = Path(path)
+        with LogReader(p) as r:
+            cams = r.cameras
+            topics = [Topic.EGO_STATE, Topic.AGENTS, Topic.STYLE_POOL] + [Topic.camera_image(c) for c in cams]
+            by_time: dict[int, dict[str, Any]] = {}
+            for _, ch, msg in r.iter_raw([t for t in topics if t in r.topics]):
+                slot = by_time.setdefault(msg.log_time, {"images": set()})
+                if ch.topic == Topic.EGO_STATE:
+                    slot["ego"] = decode(Schema.EGO_STATE, msg.data)
+                elif ch.topic == Topic.AGENTS:
+                    slot["agents"] = decode(Schema.AGENTS, msg.data)
+                elif ch.topic == Topic.STYLE_POOL:
+                    slot["pool"] = decode(Schema.STYLE_POOL, msg.data)
+                else:
+                    cam = Topic.camera_of(ch.topic)
+                    if cam is not None:
+                        slot["images"].add(cam)
+            times = sorted(t for t, s in by_time.items() if "ego" in s)
+            return cls(
+                path=p,
+                times_ns=times,
+                egos=[by_time[t]["ego"] for t in times],
+                agents=[by_time[t].get("agents") for t in times],
+                pools=[by_time[t].get("pool") for t in times],
+                cameras=cams,
+                has_images=[by_time[t]["images"] for t in times],
+                keyframe_hz=r.metadata.keyframe_hz,
+            )
+
+    def has_history(self, i: int) -> bool:
+        if i < HISTORY_FRAMES - 1:
+            return False
+        limit = MAX_GAP_PERIODS * 1e9 / self.keyframe_hz
+        return all(self.times_ns[j] - self.times_ns[j - 1] <= limit for j in range(i - HISTORY_FRAMES + 2, i + 1))
+
+    def history(self, i: int) -> list[EgoState]:
+        return self.egos[i - HISTORY_FRAMES + 1 : i + 1]
+
+    def eligibility(self, i: int, cameras: Sequence[str], *, need_pool: bool) -> str | None:
+        """None when keyframe ``i`` can be used, else the reason it cannot."""
+        if not self.has_history(i):
+            return "fewer than 4 keyframes of history" if i < HISTORY_FRAMES - 1 else "a time gap within the history"
+        missing = [c for c in cameras if c not in self.has_images[i]]
+        if missing:
+            return f"no image from {', '.join(missing)}"
+        if need_pool and self.pools[i] is None:
+            return "no style pool (no full 4 s future)"
+        return None
+
+
+@dataclass
+class KeyframeIndex:
+    """Eligible (log, keyframe) pairs over many logs, with the reasons others were skipped."""
+
+    logs: list[LogKeyframes]
+    entries: list[tuple[int, int]]  # (log position, keyframe position)
+    skipped: Counter[str] = field(default_factory=Counter)
+
+    @classmethod
+    def build(cls, paths: Sequence[str | Path], *, cameras: Sequence[str], need_pool: bool = True) -> KeyframeIndex:
+        logs = [LogKeyframes.read(p) for p in paths]
+        entries: list[tuple[int, int]] = []
+        skipped: Counter[str] = Counter()
+        for li, lk in enumerate(logs):
+            for ki in range(len(lk.times_ns)):
+                why = lk.eligibility(ki, cameras, need_pool=need_pool)
+                if why is None:
+                    entries.append((li, ki))
+                else:
+                    skipped[why] += 1
+        if not entries:
+            reasons = "; ".join(f"{n}× {w}" for w, n in skipped.most_common()) or "the logs have no keyframes"
+            raise D3moeError(f"no usable keyframes in {len(logs)} log(s) for cameras {', '.join(cameras)}: {reasons}")
+        return cls(logs, entries, skipped)
+
+    def __len__(self) -> int:
+        return len(self.entries)
+
+    def split_by_log(self, val_fraction: float, *, seed: int = 0) -> tuple[KeyframeIndex, KeyframeIndex]:
+        """Hold out whole logs (never neighbouring keyframes of one log) for validation."""
+        n_logs = len(self.logs)
+        rng = np.random.default_rng(seed)
+        order = rng.permutation(n_logs)
+        n_val = max(1, round(val_fraction * n_logs)) if n_logs > 1 and val_fraction > 0 else 0
+        val_logs = set(order[:n_val].tolist())
+        train = [e for e in self.entries if e[0] not in val_logs]
+        val = [e for e in self.entries if e[0] in val_logs]
+        if not train:
+            raise D3moeError("validation split left no training keyframes; give more logs or a smaller --val")
+        return KeyframeIndex(self.logs, train), KeyframeIndex(self.logs, val)
+
+    def style_targets(self) -> np.ndarray:
+        """(N, 3, 8, 3) style pool poses of every entry (for routing statistics and normalisation)."""
+        out = np.zeros((len(self.entries), len(STYLES), 8, 3))
+        for n, (li, ki) in enumerate(self.entries):
+            pool = self.logs[li].pools[ki]
+            if pool is not None:
+                out[n] = pool.poses()
+        return out
+
+
+class McapKeyframeSource:
+    """Training samples from a ``KeyframeIndex``: the ``KeyframeSource`` protocol of ``d3moe_model.data``.
+
+    ``sample(i)`` -> {"images": {cam: (H, W, 3) uint8 RGB}, "ego_history": (4, 7) float32,
+    "command": (4,) float32, "targets": (3, 8, 3) float32, "target_valid": (3,) bool}.
+    Features come from the keyframe and its history only; targets from the style pool.
+    """
+
+    def __init__(self, index: KeyframeIndex, *, cameras: Sequence[str], image_hw: tuple[int, int]) -> None:
+        self.index = index
+        self.cameras = tuple(cameras)
+        self.image_hw = image_hw
+        self._readers: dict[int, LogReader] = {}
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def __getstate__(self) -> dict[str, Any]:  # worker processes open their own files
+        state = dict(self.__dict__)
+        state["_readers"] = {}
+        return state
+
+    def _reader(self, li: int) -> LogReader:
+        r = self._readers.get(li)
+        if r is None:
+            r = LogReader(self.index.logs[li].path)
+            self._readers[li] = r
+        return r
+
+    def images(self, li: int, ki: int) -> dict[str, np.ndarray]:
+        lk = self.index.logs[li]
+        t = lk.times_ns[ki]
+        r = self._reader(li)
+        out: dict[str, np.ndarray] = {}
+        for kf in r.iter_keyframes(start_ns=t, end_ns=t + 1, cameras=self.cameras, first_index=ki):
+            for cam in self.cameras:
+                out[cam] = decode_image(kf.images[cam], self.image_hw)
+        return out
+
+    def features(self, li: int, ki: int) -> dict[str, Any]:
+        lk = self.index.logs[li]
+        return {
+            "images": self.images(li, ki),
+            "ego_history": ego_history_features(lk.history(ki)),
+            "command": command_feature(lk.egos[ki]),
+        }
+
+    def targets(self, li: int, ki: int) -> dict[str, np.ndarray]:
+        pool = self.index.logs[li].pools[ki]
+        if pool is None:
+            return {"targets": np.zeros((3, 8, 3), np.float32), "target_valid": np.zeros(3, bool)}
+        return {"targets": pool.poses().astype(np.float32), "target_valid": np.ones(3, bool)}
+
+    def sample(self, i: int) -> dict[str, Any]:
+        li, ki = self.index.entries[i]
+        return {**self.features(li, ki), **self.targets(li, ki)}
+
+    def close(self) -> None:
+        for r in self._readers.values():
+            r.close()
+        self._readers.clear()
+
+
+def style_of_index(i: int) -> Style:
+    return STYLES[i]

@@ -1,0 +1,214 @@
+"""Where the ego's footprint is on the map at every simulated state: NAVSIM's ``EgoAreaIndex`` flags.
+
+NAVSIM (``pdm_planner/scoring/pdm_scorer.py::_calculate_ego_area``) tests the four footprint corners and the
+centre against the map polygons:
+
+- *non-drivable area*: a corner lies in no drivable polygon (roadblocks, intersections, drivable and car-park
+  areas);
+- *multiple lanes*: more than one lane polygon holds a corner and no single lane holds all four;
+- *oncoming traffic*: the centre lies in no lane of the route.
+
+Here the drivable area is the union of the map's drivable polygons, its lanes (centerline buffered by half the
+lane width, flat ends) and its intersections. Our maps carry no route, so "a lane of the route" becomes "a
+lane whose direction at that point is within 90 degrees of the ego's heading": a footprint centre outside
+every lane that runs the ego's way is in oncoming traffic, as in NAVSIM. Points exactly on a polygon's
+boundary count as inside. Geometry is indexed once per :class:`~d3moe_logs.maps.MapData` and cached.
+"""
+
+from __future__ import annotations
+
+import weakref
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from d3moe_logs.geometry import wrap_angle
+from d3moe_logs.maps import MapData
+from d3moe_logs.scoring.constants import EGO_CIRCUMRADIUS_M
+from d3moe_logs.scoring.paths import LaneIndex, Polyline, SortedPoints, lane_index
+from d3moe_logs.scoring.simulate import SimulatedStates, footprint_corners
+
+_ALIGNED_RAD = np.pi / 2.0
+
+
+@dataclass(frozen=True, eq=False)
+class MapGeometry:
+    """Shapely geometry of one map (world frame), prepared for point queries, and its lane index."""
+
+    drivable: Any | None  # union of drivable areas, lane polygons and intersections
+    drivable_core: (
+        Any | None
+    )  # the drivable area shrunk by the ego's circumradius: a centre in it has all corners in
+    intersections: Any | None  # union of intersection polygons and lanes flagged in_intersection
+    lanes: LaneIndex
+
+
+_GEOMETRY: weakref.WeakKeyDictionary[MapData, MapGeometry] = weakref.WeakKeyDictionary()
+
+
+def map_geometry(map_data: MapData) -> MapGeometry:
+    geom = _GEOMETRY.get(map_data)
+    if geom is not None:
+        return geom
+    import shapely
+    from shapely.geometry import LineString
+    from shapely.geometry import Polygon as SPolygon
+    from shapely.ops import unary_union
+
+    index = lane_index(map_data)
+    lane_polys: list[Any] = []
+    inter_lanes: list[Any] = []
+    for lane, line in zip(index.lanes, index.lines):
+        if line is None:
+            continue
+        poly = LineString(line.points).buffer(lane.width_m / 2.0, cap_style="flat")
+        lane_polys.append(poly)
+        if lane.in_intersection:
+            inter_lanes.append(poly)
+    drivable_parts = [
+        SPolygon(p.exterior, list(p.holes)).buffer(0) for p in map_data.drivable if len(p.exterior) >= 3
+    ]
+    inter_parts = [SPolygon(p.exterior).buffer(0) for p in map_data.intersections if len(p.exterior) >= 3]
+    all_drivable = drivable_parts + lane_polys + inter_parts
+    drivable = unary_union(all_drivable) if all_drivable else None
+    core = drivable.buffer(-EGO_CIRCUMRADIUS_M - 1e-3) if drivable is not None else None
+    intersections = unary_union(inter_parts + inter_lanes) if (inter_parts or inter_lanes) else None
+    for g in (drivable, core, intersections):
+        if g is not None:
+            shapely.prepare(g)
+    geom = MapGeometry(drivable, core, intersections, index)
+    _GEOMETRY[map_data] = geom
+    return geom
+
+
+class EgoAreas:
+    """Per candidate and state (N, 41): where the footprint is. ``has_*`` say which map layers exist nearby.
+
+    ``non_drivable``, ``oncoming`` and the intersection flags are computed for every state (DAC, DDC and lane
+    keeping need them all). "In multiple lanes" only matters where a collision or a TTC hit is being judged,
+    so it is computed on demand for those (candidate, state) pairs by :meth:`multiple_lanes_at`.
+    """
+
+    def __init__(
+        self,
+        *,
+        non_drivable: np.ndarray,
+        oncoming: np.ndarray,
+        center_in_intersection: np.ndarray,
+        rear_in_intersection: np.ndarray,
+        has_drivable: bool,
+        has_lanes: bool,
+        states: SimulatedStates,
+        world_pose_se2: np.ndarray,
+        lanes: tuple[tuple[Polyline, float], ...],
+    ) -> None:
+        self.non_drivable = non_drivable
+        self.oncoming = oncoming
+        self.center_in_intersection = center_in_intersection
+        self.rear_in_intersection = rear_in_intersection
+        self.has_drivable = has_drivable
+        self.has_lanes = has_lanes
+        self._states = states
+        self._pose = world_pose_se2
+        self._lanes = lanes  # nearby lane centerlines (world) with their half widths
+
+    def multiple_lanes_at(self, n_idx: np.ndarray, t_idx: np.ndarray | int) -> np.ndarray:
+        """(P,) bool: at these (candidate, state) pairs, more than one lane holds a corner and none holds
+        all four."""
+        n_arr = np.asarray(n_idx, dtype=np.int64)
+        t_arr = np.broadcast_to(np.asarray(t_idx, dtype=np.int64), n_arr.shape)
+        st = self._states
+        corners = _to_world(
+            self._pose,
+            footprint_corners(st.x_m[n_arr, t_arr], st.y_m[n_arr, t_arr], st.heading_rad[n_arr, t_arr]),
+        )  # (P, 4, 2)
+        with_corner = np.zeros(len(n_arr), dtype=np.int64)
+        with_all = np.zeros(len(n_arr), dtype=bool)
+        if len(n_arr) == 0:
+            return with_all
+        points = SortedPoints(corners)
+        for line, half_w in self._lanes:
+            inside, _, _ = line.project_near(points, half_w, flat_ends=True)  # (P, 4)
+            n_in = inside.sum(axis=-1)
+            with_corner += n_in > 0
+            with_all |= n_in == 4
+        return (with_corner > 1) & ~with_all
+
+    def multiple_lanes(self) -> np.ndarray:
+        """(N, T) bool for every state (the full array; the metrics use :meth:`multiple_lanes_at`)."""
+        n, t = self._states.x_m.shape
+        nn, tt = np.meshgrid(np.arange(n), np.arange(t), indexing="ij")
+        return self.multiple_lanes_at(nn.ravel(), tt.ravel()).reshape(n, t)
+
+
+def _in_geometry(geom: Any, points: np.ndarray) -> np.ndarray:
+    import shapely
+
+    flat = points.reshape(-1, 2)
+    inside = shapely.intersects_xy(geom, flat[:, 0], flat[:, 1])
+    return np.asarray(inside, dtype=bool).reshape(points.shape[:-1])
+
+
+def _to_world(pose: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    out = np.empty_like(xy)
+    out[..., 0] = pose[0] + c * xy[..., 0] - s * xy[..., 1]
+    out[..., 1] = pose[1] + s * xy[..., 0] + c * xy[..., 1]
+    return out
+
+
+def ego_areas(states: SimulatedStates, map_data: MapData, world_pose_se2: np.ndarray) -> EgoAreas:
+    """The area flags of every state of every candidate (see the module docstring)."""
+    geom = map_geometry(map_data)
+    pose = np.asarray(world_pose_se2, dtype=np.float64)
+    centres = _to_world(pose, states.centers())  # (N, T, 2)
+    rears = _to_world(pose, np.stack([states.x_m, states.y_m], axis=-1))  # (N, T, 2)
+    heading_w = states.heading_rad + pose[2]
+    shape = states.x_m.shape
+
+    non_drivable = np.zeros(shape, dtype=bool)
+    if geom.drivable is not None:
+        # corners are tested only where the centre is not deep inside (within the circumradius of an edge)
+        edge = (
+            ~_in_geometry(geom.drivable_core, centres)
+            if geom.drivable_core is not None
+            else np.ones(shape, bool)
+        )
+        if edge.any():
+            corners = _to_world(
+                pose, footprint_corners(states.x_m[edge], states.y_m[edge], states.heading_rad[edge])
+            )
+            non_drivable[edge] = ~_in_geometry(geom.drivable, corners).all(axis=-1)
+    if geom.intersections is not None:
+        centre_inter = _in_geometry(geom.intersections, centres)
+        rear_inter = _in_geometry(geom.intersections, rears)
+    else:
+        centre_inter = np.zeros(shape, dtype=bool)
+        rear_inter = np.zeros(shape, dtype=bool)
+
+    flat_centres = centres.reshape(-1, 2)
+    lo = flat_centres.min(axis=0) - EGO_CIRCUMRADIUS_M
+    hi = flat_centres.max(axis=0) + EGO_CIRCUMRADIUS_M
+    lanes: list[tuple[Polyline, float]] = []
+    for i in geom.lanes.near((lo[0], lo[1], hi[0], hi[1])):
+        line = geom.lanes.lines[int(i)]
+        if line is not None:
+            lanes.append((line, geom.lanes.lanes[int(i)].width_m / 2.0))
+    in_aligned_lane = np.zeros(shape, dtype=bool)
+    centre_set = SortedPoints(centres)
+    for line, half_w in lanes:
+        inside_c, _, lane_heading = line.project_near(centre_set, half_w, flat_ends=True)  # (N, T)
+        in_aligned_lane |= inside_c & (np.abs(wrap_angle(heading_w - lane_heading)) < _ALIGNED_RAD)
+    has_lanes = len(lanes) > 0
+    return EgoAreas(
+        non_drivable=np.asarray(non_drivable, dtype=bool),
+        oncoming=~in_aligned_lane if has_lanes else np.zeros(shape, dtype=bool),
+        center_in_intersection=centre_inter,
+        rear_in_intersection=rear_inter,
+        has_drivable=geom.drivable is not None,
+        has_lanes=has_lanes,
+        states=states,
+        world_pose_se2=pose,
+        lanes=tuple(lanes),
+    )

@@ -1,0 +1,425 @@
+"""The PDM subscores, vectorised over candidates (and agents); loops run over the 41 states only.
+
+Each function cites the NAVSIM method it re-implements (``pdm_planner/scoring/pdm_scorer.py`` unless noted)
+and says where it differs.
+"""
+
+from __future__ import annotations
+
+from enum import IntEnum
+
+import numpy as np
+
+from d3moe_logs.scoring.constants import (
+    ACCEL_SAVGOL,
+    AHEAD_ANGLE_RAD,
+    BEHIND_ANGLE_RAD,
+    COLLISION_STOPPED_SPEED_MPS,
+    COMFORT_DECIMALS,
+    DRIVING_DIRECTION_COMPLIANCE_M,
+    DRIVING_DIRECTION_HORIZON_S,
+    DRIVING_DIRECTION_VIOLATION_M,
+    EGO_CIRCUMRADIUS_M,
+    EGO_FRONT_LENGTH_M,
+    EGO_HALF_LENGTH_M,
+    EGO_HALF_WIDTH_M,
+    EGO_REAR_AXLE_TO_CENTER_M,
+    JERK_SAVGOL,
+    LANE_KEEPING_DEVIATION_M,
+    LANE_KEEPING_WINDOW_S,
+    MAX_ABS_LAT_ACCEL_MPS2,
+    MAX_ABS_LON_JERK_MPS3,
+    MAX_ABS_MAG_JERK_MPS3,
+    MAX_ABS_YAW_ACCEL_RADPS2,
+    MAX_ABS_YAW_RATE_RADPS,
+    MAX_LON_ACCEL_MPS2,
+    MIN_LON_ACCEL_MPS2,
+    NC_SCORE_AGENT,
+    NC_SCORE_STATIC,
+    SIM_DT_S,
+    TTC_HORIZON_S,
+    TTC_PROJECTION_STRIDE,
+    TTC_STOPPED_SPEED_MPS,
+)
+from d3moe_logs.scoring.forecast import AgentForecast, ForecastColumn
+from d3moe_logs.scoring.map_areas import EgoAreas
+from d3moe_logs.scoring.paths import Polyline
+from d3moe_logs.scoring.savgol import savgol_matrix
+from d3moe_logs.scoring.simulate import SimulatedStates
+
+
+# -- comfort -------------------------------------------------------------------------------------------------
+class ComfortCheck(IntEnum):
+    """Columns of the (N, 6) array of :func:`comfort_checks`, in NAVSIM's ``ego_is_comfortable`` order."""
+
+    LON_ACCEL = 0
+    LAT_ACCEL = 1
+    JERK = 2
+    LON_JERK = 3
+    YAW_ACCEL = 4
+    YAW_RATE = 5
+
+
+def comfort_signals(states: SimulatedStates) -> dict[ComfortCheck, np.ndarray]:
+    """The six filtered (N, 41) signals NAVSIM bounds (``pdm_comfort_metrics.py``).
+
+    Accelerations are taken at the footprint centre as NAVSIM does, but with the rigid-body shift done right:
+    ``a_c = a_r + alpha x r - omega^2 r`` (r = 1.461 m forward) -- NAVSIM's ``get_acceleration_shifted`` adds
+    ``r (omega^2 + alpha)`` to both components, and its bicycle model has no lateral acceleration at all, so
+    its lateral-acceleration bound only ever sees the logged initial state. Here the lateral acceleration is
+    the real centripetal one, so that bound is live. Filters, windows and the 8-decimal rounding are NAVSIM's.
+    """
+    n_t = states.x_m.shape[1]
+    smooth = savgol_matrix(n_t, *ACCEL_SAVGOL).T
+    deriv = savgol_matrix(n_t, *JERK_SAVGOL, deriv=1, delta=SIM_DT_S).T
+    omega, alpha = states.yaw_rate_radps, states.yaw_accel_radps2
+    d = EGO_REAR_AXLE_TO_CENTER_M
+    lon_c = np.round((states.lon_accel_mps2 - omega**2 * d) @ smooth, COMFORT_DECIMALS)
+    lat_c = np.round((states.lat_accel_mps2 + alpha * d) @ smooth, COMFORT_DECIMALS)
+    mag = np.round(np.hypot(states.lon_accel_mps2, states.lat_accel_mps2) @ smooth, COMFORT_DECIMALS)
+    return {
+        ComfortCheck.LON_ACCEL: lon_c,
+        ComfortCheck.LAT_ACCEL: lat_c,
+        ComfortCheck.JERK: np.round(mag @ deriv, COMFORT_DECIMALS),
+        ComfortCheck.LON_JERK: np.round(lon_c @ deriv, COMFORT_DECIMALS),
+        ComfortCheck.YAW_ACCEL: np.round(alpha, COMFORT_DECIMALS),
+        ComfortCheck.YAW_RATE: np.round(omega, COMFORT_DECIMALS),
+    }
+
+
+_BOUNDS: dict[ComfortCheck, tuple[float, float]] = {
+    ComfortCheck.LON_ACCEL: (MIN_LON_ACCEL_MPS2, MAX_LON_ACCEL_MPS2),
+    ComfortCheck.LAT_ACCEL: (-MAX_ABS_LAT_ACCEL_MPS2, MAX_ABS_LAT_ACCEL_MPS2),
+    ComfortCheck.JERK: (-MAX_ABS_MAG_JERK_MPS3, MAX_ABS_MAG_JERK_MPS3),
+    ComfortCheck.LON_JERK: (-MAX_ABS_LON_JERK_MPS3, MAX_ABS_LON_JERK_MPS3),
+    ComfortCheck.YAW_ACCEL: (-MAX_ABS_YAW_ACCEL_RADPS2, MAX_ABS_YAW_ACCEL_RADPS2),
+    ComfortCheck.YAW_RATE: (-MAX_ABS_YAW_RATE_RADPS, MAX_ABS_YAW_RATE_RADPS),
+}
+
+
+def comfort_checks(states: SimulatedStates) -> np.ndarray:
+    """(N, 6) bool: each bound held (strictly, as NAVSIM's ``_within_bound``) over all 41 states."""
+    signals = comfort_signals(states)
+    out = np.zeros((len(states), len(ComfortCheck)), dtype=bool)
+    for check, (lo, hi) in _BOUNDS.items():
+        v = signals[check]
+        out[:, check] = np.all((v > lo) & (v < hi), axis=-1)
+    return out
+
+
+def comfort(states: SimulatedStates) -> np.ndarray:
+    """(N,) 1.0 where all six bounds hold, else 0.0 (NAVSIM v1's C)."""
+    return np.asarray(comfort_checks(states).all(axis=-1), dtype=np.float64)
+
+
+# -- oriented boxes ------------------------------------------------------------------------------------------
+_Num = np.ndarray | float
+
+
+def boxes_overlap(
+    ax: _Num, ay: _Num, ah: _Num, a_half_len: _Num, a_half_wid: _Num,
+    bx: _Num, by: _Num, bh: _Num, b_half_len: _Num, b_half_wid: _Num,
+) -> np.ndarray:  # fmt: skip
+    """Whether oriented rectangles A and B intersect (touching counts), by the separating axis theorem.
+
+    All arguments broadcast: centres, headings, half-lengths (along the heading) and half-widths. A degenerate
+    rectangle (zero half-length) is a segment, which is how the front-bumper test uses it. Two rectangles are
+    disjoint exactly when the centre distance projected on one of the four edge normals exceeds the sum of the
+    projected half-extents.
+    """
+    dx, dy = np.subtract(bx, ax), np.subtract(by, ay)
+    ca, sa = np.cos(ah), np.sin(ah)
+    cb, sb = np.cos(bh), np.sin(bh)
+    c = np.abs(ca * cb + sa * sb)  # |cos(bh - ah)|
+    s = np.abs(sa * cb - ca * sb)  # |sin(bh - ah)|
+    eps = 1e-9
+    sep = np.abs(dx * ca + dy * sa) > a_half_len + b_half_len * c + b_half_wid * s + eps
+    sep |= np.abs(-dx * sa + dy * ca) > a_half_wid + b_half_len * s + b_half_wid * c + eps
+    sep |= np.abs(dx * cb + dy * sb) > b_half_len + a_half_len * c + a_half_wid * s + eps
+    sep |= np.abs(-dx * sb + dy * cb) > b_half_wid + a_half_len * s + a_half_wid * c + eps
+    return np.asarray(~sep, dtype=bool)
+
+
+def _relative_cos(
+    rear_x: np.ndarray, rear_y: np.ndarray, heading: np.ndarray, px: np.ndarray, py: np.ndarray
+) -> np.ndarray:
+    """cos of the angle between the ego heading and the rear-axle -> point vector; NaN when they coincide.
+
+    nuplan ``idm/utils.py::get_agent_relative_angle`` (arccos of this); NaN makes both "ahead" and "behind"
+    false, as nuplan's division by a zero norm does.
+    """
+    dx, dy = px - rear_x, py - rear_y
+    norm = np.hypot(dx, dy)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cos = (np.cos(heading) * dx + np.sin(heading) * dy) / norm
+    return np.where(norm > 1e-9, cos, np.nan)
+
+
+_COS_AHEAD = float(np.cos(AHEAD_ANGLE_RAD))
+_COS_BEHIND = float(np.cos(BEHIND_ANGLE_RAD))
+
+
+class _EgoAt:
+    """The ego at one state for all candidates: rear axle, heading and footprint centre, each (N,)."""
+
+    def __init__(self, states: SimulatedStates, t: int) -> None:
+        self.h = states.heading_rad[:, t]
+        self.rx = states.x_m[:, t]
+        self.ry = states.y_m[:, t]
+        self.cx = self.rx + EGO_REAR_AXLE_TO_CENTER_M * np.cos(self.h)
+        self.cy = self.ry + EGO_REAR_AXLE_TO_CENTER_M * np.sin(self.h)
+
+
+class _PairFinder:
+    """Finds the (candidate, agent) pairs whose footprints intersect at one agent state.
+
+    Broad phase in float32 on preallocated (N, A) buffers: agents nowhere near the candidates' bounding box
+    are dropped, then bounding circles; the separating-axis test runs in float64 on the surviving pairs only.
+    Invalid agent states are moved to infinity and non-moving candidates passed as NaN, so neither needs a
+    mask.
+    """
+
+    def __init__(self, forecast: AgentForecast, n: int) -> None:
+        b = forecast.boxes  # (A, T, 5)
+        self.boxes = b
+        self.half_len = b[..., ForecastColumn.LENGTH] / 2.0  # (A, T)
+        self.half_wid = b[..., ForecastColumn.WIDTH] / 2.0
+        reach = EGO_CIRCUMRADIUS_M + np.hypot(self.half_len, self.half_wid)
+        self.reach = reach
+        self.reach2 = (reach**2).astype(np.float32)
+        self.bx = np.where(forecast.valid, b[..., ForecastColumn.X], np.inf).astype(np.float32)
+        self.by = np.where(forecast.valid, b[..., ForecastColumn.Y], np.inf).astype(np.float32)
+        a = len(forecast)
+        self._buf1 = np.empty((n, a), dtype=np.float32)
+        self._buf2 = np.empty((n, a), dtype=np.float32)
+        self._mask = np.empty((n, a), dtype=bool)
+
+    def pairs(
+        self, cx: np.ndarray, cy: np.ndarray, h: np.ndarray, t: int, active: np.ndarray, rows: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Index arrays (candidates, agents) of intersecting pairs among the candidates ``rows``.
+
+        ``cx, cy, h`` (N,) are the candidates' footprint centres and headings; ``active`` (N, A) masks pairs
+        to consider at all.
+        """
+        empty = np.zeros(0, dtype=np.int64)
+        r = len(rows)
+        if r == 0:
+            return empty, empty
+        px, py = cx[rows], cy[rows]
+        lo_x, hi_x, lo_y, hi_y = px.min(), px.max(), py.min(), py.max()
+        bx, by, reach = self.bx[:, t], self.by[:, t], self.reach[:, t]
+        alive = np.flatnonzero(
+            (bx >= lo_x - reach) & (bx <= hi_x + reach) & (by >= lo_y - reach) & (by <= hi_y + reach)
+        )
+        k = len(alive)
+        if k == 0:
+            return empty, empty
+        b1, b2, m = self._buf1[:r, :k], self._buf2[:r, :k], self._mask[:r, :k]
+        np.subtract(px.astype(np.float32)[:, None], bx[alive][None], out=b1)
+        np.square(b1, out=b1)
+        np.subtract(py.astype(np.float32)[:, None], by[alive][None], out=b2)
+        np.square(b2, out=b2)
+        b1 += b2
+        np.less_equal(b1, self.reach2[alive, t][None], out=m)
+        m &= active[np.ix_(rows, alive)]
+        flat = np.flatnonzero(m)
+        if len(flat) == 0:
+            return empty, empty
+        r_local, a_local = np.divmod(flat, k)
+        n_idx, a_idx = rows[r_local], alive[a_local]
+        boxes = self.boxes[a_idx, t]
+        hit = boxes_overlap(
+            cx[n_idx], cy[n_idx], h[n_idx], EGO_HALF_LENGTH_M, EGO_HALF_WIDTH_M,
+            boxes[:, ForecastColumn.X], boxes[:, ForecastColumn.Y], boxes[:, ForecastColumn.YAW],
+            self.half_len[a_idx, t], self.half_wid[a_idx, t],
+        )  # fmt: skip
+        return n_idx[hit], a_idx[hit]
+
+
+def initially_overlapping(states: SimulatedStates, forecast: AgentForecast) -> np.ndarray:
+    """(A,) agents that overlap the ego's footprint at the current state (identical for every candidate).
+
+    NAVSIM's closed-loop PDM observation ignores such tracks for the whole horizon
+    (``observation/pdm_observation.py::update``, "save collided objects to ignore in the future"); the scorer
+    does the same, so a detection box that already touches the ego does not zero every candidate alike.
+    """
+    a = len(forecast)
+    if a == 0 or len(states) == 0:
+        return np.zeros(a, dtype=bool)
+    boxes = forecast.boxes[:, 0]
+    hit = boxes_overlap(
+        EGO_REAR_AXLE_TO_CENTER_M, 0.0, 0.0, EGO_HALF_LENGTH_M, EGO_HALF_WIDTH_M,
+        boxes[:, ForecastColumn.X], boxes[:, ForecastColumn.Y], boxes[:, ForecastColumn.YAW],
+        boxes[:, ForecastColumn.LENGTH] / 2.0, boxes[:, ForecastColumn.WIDTH] / 2.0,
+    )  # fmt: skip
+    return np.asarray(hit & forecast.valid[:, 0], dtype=bool)
+
+
+# -- NC ------------------------------------------------------------------------------------------------------
+def no_at_fault_collision(
+    states: SimulatedStates, forecast: AgentForecast, areas: EgoAreas | None, ignored: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """NC per candidate (1, 0.5 or 0) and the first at-fault collision time in s (inf if none).
+
+    ``_calculate_no_at_fault_collision`` with ``pdm_scorer_utils.py::get_collision_type``. Per overlapping
+    (candidate, track) at each state, in this order: the ego stopped (<= 0.05 m/s) -> not at fault; the track
+    stopped (a static class, or <= 0.05 m/s at that state) -> at fault; the track behind the ego (> 150
+    degrees from the heading, seen from the rear axle) -> rear-end by the other agent, not at fault; the ego's
+    front bumper touches it -> at fault; else lateral -> at fault when the ego straddles lanes or leaves the
+    drivable area (with a map), always without a map. A track in a not-at-fault collision is ignored for that
+    candidate from then on. At fault: 0 against vehicles, pedestrians and bicycles, 0.5 against static
+    objects. NAVSIM reads the track's speed from its first sighting; here it is the speed at that state.
+    """
+    n, a = len(states), len(forecast)
+    nc = np.ones(n)
+    first_time = np.full(n, np.inf)
+    if a == 0 or n == 0:
+        return nc, first_time
+    active = np.ones(
+        (n, a), dtype=bool
+    )  # False once a pair is ignored (initial overlap, not-at-fault collision)
+    active[:, ignored] = False
+    static = forecast.is_static
+    speeds = forecast.speeds_mps
+    pair_score = np.where(static, NC_SCORE_STATIC, NC_SCORE_AGENT)
+    finder = _PairFinder(forecast, n)
+    for t in range(states.x_m.shape[1]):
+        ego = _EgoAt(states, t)
+        rows = np.flatnonzero(nc > NC_SCORE_AGENT)  # a candidate at the lowest score cannot change any more
+        n_idx, a_idx = finder.pairs(ego.cx, ego.cy, ego.h, t, active, rows)
+        if len(n_idx) == 0:
+            continue
+        boxes = forecast.boxes[a_idx, t]
+        ego_stopped = states.speed_mps[n_idx, t] <= COLLISION_STOPPED_SPEED_MPS
+        track_stopped = static[a_idx] | (speeds[a_idx, t] <= COLLISION_STOPPED_SPEED_MPS)
+        rel = _relative_cos(
+            ego.rx[n_idx], ego.ry[n_idx], ego.h[n_idx], boxes[:, ForecastColumn.X], boxes[:, ForecastColumn.Y]
+        )
+        behind = rel < _COS_BEHIND  # NaN compares false
+        hh = ego.h[n_idx]
+        front_x = ego.rx[n_idx] + EGO_FRONT_LENGTH_M * np.cos(hh)
+        front_y = ego.ry[n_idx] + EGO_FRONT_LENGTH_M * np.sin(hh)
+        front = boxes_overlap(  # the front bumper as a zero-length box
+            front_x, front_y, hh, 0.0, EGO_HALF_WIDTH_M,
+            boxes[:, ForecastColumn.X], boxes[:, ForecastColumn.Y], boxes[:, ForecastColumn.YAW],
+            boxes[:, ForecastColumn.LENGTH] / 2.0, boxes[:, ForecastColumn.WIDTH] / 2.0,
+        )  # fmt: skip
+        if areas is None:
+            lateral_counts = np.ones(len(n_idx), dtype=bool)
+        else:
+            lateral_counts = areas.non_drivable[n_idx, t] | areas.multiple_lanes_at(n_idx, t)
+        moving = ~ego_stopped & ~track_stopped
+        at_fault = ~ego_stopped & (track_stopped | (moving & ~behind & (front | lateral_counts)))
+        f_n, f_a = n_idx[at_fault], a_idx[at_fault]
+        np.minimum.at(nc, f_n, pair_score[f_a])
+        np.minimum.at(first_time, f_n, t * SIM_DT_S)
+        active[n_idx[~at_fault], a_idx[~at_fault]] = False
+    return nc, first_time
+
+
+# -- TTC -----------------------------------------------------------------------------------------------------
+def time_to_collision(
+    states: SimulatedStates, forecast: AgentForecast, areas: EgoAreas | None, ignored: np.ndarray
+) -> np.ndarray:
+    """TTC within bound per candidate (1 or 0), NAVSIM's ``_calculate_ttc``.
+
+    At each state t up to 3.1 s the ego footprint is pushed ahead along its heading by speed x (0, 0.3, 0.6,
+    0.9 s) and tested against the agents at t + that time. A hit counts when the ego moves (>= 5 mm/s) and the
+    agent is ahead (within 30 degrees of the heading from the rear axle), or -- when the ego straddles lanes,
+    leaves the drivable area or is in an intersection -- is not behind (150 degrees); other hits mark the
+    track as ignored for that candidate (NAVSIM's ``temp_collided_track_ids``). Without a map only "ahead"
+    counts.
+    """
+    n, a = len(states), len(forecast)
+    ttc = np.ones(n)
+    if a == 0 or n == 0:
+        return ttc
+    n_t = states.x_m.shape[1]
+    offsets = list(range(0, int(round(TTC_HORIZON_S / SIM_DT_S)), TTC_PROJECTION_STRIDE))  # [0, 3, 6, 9]
+    active = np.ones((n, a), dtype=bool)
+    active[:, ignored] = False
+    moving = states.speed_mps >= TTC_STOPPED_SPEED_MPS
+    finder = _PairFinder(forecast, n)
+    for t in range(n_t - max(offsets)):
+        h = states.heading_rad[:, t]
+        c, s = np.cos(h), np.sin(h)
+        rx, ry = states.x_m[:, t], states.y_m[:, t]
+        for k in offsets:
+            rows = np.flatnonzero(moving[:, t] & (ttc > 0.0))  # a candidate already at 0 is settled
+            push = states.speed_mps[:, t] * k * SIM_DT_S
+            cx = rx + (EGO_REAR_AXLE_TO_CENTER_M + push) * c
+            cy = ry + (EGO_REAR_AXLE_TO_CENTER_M + push) * s
+            n_idx, a_idx = finder.pairs(cx, cy, h, t + k, active, rows)
+            if len(n_idx) == 0:
+                continue
+            boxes = forecast.boxes[a_idx, t + k]
+            rel = _relative_cos(
+                rx[n_idx], ry[n_idx], h[n_idx], boxes[:, ForecastColumn.X], boxes[:, ForecastColumn.Y]
+            )
+            counts = rel > _COS_AHEAD
+            if areas is not None:
+                undecided = ~counts & ~(rel < _COS_BEHIND)
+                if undecided.any():
+                    nu = n_idx[undecided]
+                    special = areas.non_drivable[nu, t] | areas.rear_in_intersection[nu, t]
+                    special |= areas.multiple_lanes_at(nu, t)
+                    counts[undecided] = special
+            ttc[n_idx[counts]] = 0.0
+            active[n_idx[~counts], a_idx[~counts]] = False
+    return ttc
+
+
+# -- progress, lane keeping, direction, drivable area --------------------------------------------------------
+def progress_along(states: SimulatedStates, path: Polyline) -> np.ndarray:
+    """(N,) raw progress in m: arc length of the final minus the initial footprint centre projected on
+    ``path``, clipped at 0 (``_calculate_progress``)."""
+    centres = states.centers()
+    ends = np.stack([centres[:, 0], centres[:, -1]], axis=1)  # (N, 2, 2)
+    s, _, _ = path.project(ends)
+    return np.clip(s[:, 1] - s[:, 0], 0.0, None)
+
+
+def lane_keeping(states: SimulatedStates, centerline: Polyline, areas: EgoAreas) -> np.ndarray:
+    """LK per candidate (1 or 0), NAVSIM v2's ``_calculate_lane_keeping`` (from Hydra-MDP++).
+
+    Fails when the footprint centre stays more than 0.5 m from the reference centerline for 2 s (20
+    consecutive states); states inside an intersection neither count nor reset the run.
+    """
+    centres = states.centers()
+    near, _, _ = centerline.project_near(centres, LANE_KEEPING_DEVIATION_M)
+    exceed = ~near
+    need = int(np.ceil(LANE_KEEPING_WINDOW_S / SIM_DT_S - 1e-9))
+    run = np.zeros(len(states), dtype=np.int64)
+    failed = np.zeros(len(states), dtype=bool)
+    for t in range(centres.shape[1]):
+        inside = areas.center_in_intersection[:, t]
+        run = np.where(inside, run, np.where(exceed[:, t], run + 1, 0))
+        failed |= run >= need
+    return np.where(failed, 0.0, 1.0)
+
+
+def driving_direction_compliance(states: SimulatedStates, areas: EgoAreas) -> np.ndarray:
+    """DDC per candidate (1, 0.5, 0), ``_calculate_driving_direction_compliance``.
+
+    The centre's distance travelled while in oncoming traffic (outside intersections), summed over every 1 s
+    window; its maximum below 2 m gives 1, below 6 m 0.5, else 0.
+    """
+    centres = states.centers()
+    step = np.zeros(states.x_m.shape)
+    step[:, 1:] = np.linalg.norm(np.diff(centres, axis=1), axis=-1)
+    step = np.where(areas.oncoming & ~areas.center_in_intersection, step, 0.0)
+    horizon = int(round(DRIVING_DIRECTION_HORIZON_S / SIM_DT_S))
+    cum = np.concatenate([np.zeros((len(states), 1)), np.cumsum(step, axis=1)], axis=1)
+    idx = np.arange(states.x_m.shape[1])
+    window = cum[:, idx + 1] - cum[:, np.maximum(0, idx - horizon)]  # sum over [t - horizon, t]
+    worst = window.max(axis=1) if window.size else np.zeros(len(states))
+    return np.where(
+        worst < DRIVING_DIRECTION_COMPLIANCE_M, 1.0, np.where(worst < DRIVING_DIRECTION_VIOLATION_M, 0.5, 0.0)
+    )
+
+
+def drivable_area_compliance(areas: EgoAreas) -> np.ndarray:
+    """DAC per candidate: 0 if any corner leaves the drivable area at any state
+    (``_calculate_drivable_area_compliance``)."""
+    return np.where(areas.non_drivable.any(axis=1), 0.0, 1.0)

@@ -1,0 +1,276 @@
+"""From 8 poses at 2 Hz to 41 ego states at 10 Hz: speeds, accelerations, jerks, yaw rates, yaw accelerations.
+
+What NAVSIM does: the poses become an ``InterpolatedTrajectory`` (linear in pose) which an LQR controller
+tracks with a kinematic bicycle model, starting from the logged ego state
+(``pdm_planner/simulation/pdm_simulator.py``, ``batch_lqr.py``, ``batch_kinematic_bicycle.py``). What we do
+instead, and why:
+
+- **Positions**: per axis, the minimum-jerk interpolant through the nine knots (the current pose and the eight
+  poses): a C4 quintic spline whose initial velocity and acceleration are the ego's current ones (from
+  :class:`~d3moe_logs.records.EgoState`, ego frame) and whose third and fourth derivatives vanish at 4 s (the
+  natural end conditions of minimising the integral of squared jerk). Like the LQR it starts from the real
+  state of the car and produces smooth, physically plausible derivatives; unlike it, it passes through every
+  pose exactly, costs one (41, 11) matrix product per axis for all candidates, and needs no controller gains.
+  Finite differences of the linear interpolation NAVSIM feeds its controller would put acceleration spikes at
+  every knot, which is why the raw poses are never differentiated directly.
+- **Heading**: the direction of the rear-axle velocity (a kinematic bicycle does not slip at the rear axle),
+  reversed when the candidate drives backwards, blended below 1 m/s into the interpolated pose headings, which
+  are meaningless to differentiate from positions at a standstill.
+- **Derivatives in the body frame**: longitudinal / lateral velocity, acceleration and jerk are the spline's
+  derivatives projected on the heading and its left normal (so the lateral acceleration is the real
+  centripetal one). NAVSIM's bicycle model reports zero lateral acceleration at the rear axle; see
+  :mod:`d3moe_logs.scoring.metrics` for what that means for the comfort check.
+- **Yaw rate and yaw acceleration**: NAVSIM's Savitzky-Golay derivatives of the unwrapped heading.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import IntEnum
+from functools import cached_property, lru_cache
+
+import numpy as np
+
+from d3moe_logs.contract import TRAJ_DT_S, TRAJ_STEPS
+from d3moe_logs.records import EgoState
+from d3moe_logs.scoring.constants import (
+    EGO_FRONT_LENGTH_M,
+    EGO_HALF_LENGTH_M,
+    EGO_HALF_WIDTH_M,
+    EGO_REAR_AXLE_TO_CENTER_M,
+    SIM_DT_S,
+    SIM_STEPS,
+    YAW_ACCEL_SAVGOL,
+    YAW_RATE_SAVGOL,
+)
+from d3moe_logs.scoring.savgol import savgol_matrix
+
+_DEGREE = 5  # quintic: minimum jerk
+_N_COEF = _DEGREE + 1
+HEADING_BLEND_LOW_MPS = 0.2  # below: interpolated pose heading
+HEADING_BLEND_HIGH_MPS = 1.0  # above: direction of travel
+
+
+class CornerIndex(IntEnum):
+    """Corners of a (..., 4, 2) footprint array, in NAVSIM's ``BBCoordsIndex`` order (a closed ring)."""
+
+    FRONT_LEFT = 0
+    REAR_LEFT = 1
+    REAR_RIGHT = 2
+    FRONT_RIGHT = 3
+
+
+def _deriv_row(tau: float, order: int) -> np.ndarray:
+    """Coefficient weights of the ``order``-th derivative of sum_j c_j tau^j at ``tau``."""
+    row = np.zeros(_N_COEF)
+    for j in range(order, _N_COEF):
+        row[j] = math.factorial(j) / math.factorial(j - order) * tau ** (j - order)
+    return row
+
+
+@lru_cache(maxsize=8)
+def min_jerk_operator(
+    n_samples: int = SIM_STEPS,
+    sample_dt_s: float = SIM_DT_S,
+    n_knots: int = TRAJ_STEPS + 1,
+    knot_dt_s: float = TRAJ_DT_S,
+) -> np.ndarray:
+    """(4, n_samples, n_knots + 2): samples of the minimum-jerk interpolant and its first three derivatives.
+
+    Input layout (last axis): the n_knots knot values (the first is the current position), then the initial
+    velocity and the initial acceleration. ``samples[r] = inputs @ op[r].T``. Samples past the last knot are
+    extrapolated with the last segment's polynomial.
+    """
+    n_seg = n_knots - 1
+    n_unknown = n_seg * _N_COEF
+    n_in = n_knots + 2
+    a = np.zeros((n_unknown, n_unknown))
+    b = np.zeros((n_unknown, n_in))
+    row = 0
+    h = knot_dt_s
+    for k in range(n_seg):  # interpolation at both ends of every segment
+        cols = slice(k * _N_COEF, (k + 1) * _N_COEF)
+        a[row, cols] = _deriv_row(0.0, 0)
+        b[row, k] = 1.0
+        row += 1
+        a[row, cols] = _deriv_row(h, 0)
+        b[row, k + 1] = 1.0
+        row += 1
+    for k in range(1, n_seg):  # C1..C4 continuity at the interior knots
+        for order in range(1, _DEGREE):
+            a[row, (k - 1) * _N_COEF : k * _N_COEF] = _deriv_row(h, order)
+            a[row, k * _N_COEF : (k + 1) * _N_COEF] = -_deriv_row(0.0, order)
+            row += 1
+    a[row, 0:_N_COEF] = _deriv_row(0.0, 1)  # initial velocity
+    b[row, n_knots] = 1.0
+    row += 1
+    a[row, 0:_N_COEF] = _deriv_row(0.0, 2)  # initial acceleration
+    b[row, n_knots + 1] = 1.0
+    row += 1
+    last = slice((n_seg - 1) * _N_COEF, n_seg * _N_COEF)
+    a[row, last] = _deriv_row(h, 3)  # natural end: no jerk ...
+    row += 1
+    a[row, last] = _deriv_row(h, 4)  # ... and no snap at the end
+    row += 1
+    assert row == n_unknown
+    coef = np.linalg.solve(a, b)  # (n_unknown, n_in)
+    op = np.zeros((4, n_samples, n_in))
+    for i in range(n_samples):
+        t = i * sample_dt_s
+        k = min(int(math.floor(t / h + 1e-9)), n_seg - 1)
+        tau = t - k * h
+        for order in range(4):
+            op[order, i] = _deriv_row(tau, order) @ coef[k * _N_COEF : (k + 1) * _N_COEF]
+    op.setflags(write=False)
+    return op
+
+
+def smoothstep(x: np.ndarray) -> np.ndarray:
+    """3x^2 - 2x^3 on [0, 1], clipped outside."""
+    c = np.clip(x, 0.0, 1.0)
+    return c * c * (3.0 - 2.0 * c)
+
+
+@dataclass(frozen=True, eq=False)
+class SimulatedStates:
+    """N candidates at 41 states (0..4 s, 10 Hz), rear axle, in the keyframe's ego frame. Every array is
+    (N, 41)."""
+
+    x_m: np.ndarray
+    y_m: np.ndarray
+    heading_rad: np.ndarray  # unwrapped along time (continuous), counter-clockwise
+    speed_mps: np.ndarray  # magnitude of the rear-axle velocity
+    lon_velocity_mps: np.ndarray  # body frame: along the heading (negative when reversing)
+    lat_velocity_mps: np.ndarray  # body frame: to the left
+    lon_accel_mps2: np.ndarray
+    lat_accel_mps2: np.ndarray
+    lon_jerk_mps3: np.ndarray
+    lat_jerk_mps3: np.ndarray
+    yaw_rate_radps: np.ndarray
+    yaw_accel_radps2: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.x_m.shape[0])
+
+    @property
+    def time_s(self) -> np.ndarray:
+        return np.arange(self.x_m.shape[1]) * SIM_DT_S
+
+    @cached_property
+    def _cos_sin(self) -> tuple[np.ndarray, np.ndarray]:
+        return np.cos(self.heading_rad), np.sin(self.heading_rad)
+
+    def centers(self) -> np.ndarray:
+        """(N, 41, 2) centre of the footprint."""
+        return self._centers
+
+    @cached_property
+    def _centers(self) -> np.ndarray:
+        c, s = self._cos_sin
+        return np.stack(
+            [self.x_m + EGO_REAR_AXLE_TO_CENTER_M * c, self.y_m + EGO_REAR_AXLE_TO_CENTER_M * s], -1
+        )
+
+    def front_centers(self) -> np.ndarray:
+        """(N, 41, 2) middle of the front bumper."""
+        c, s = self._cos_sin
+        return np.stack([self.x_m + EGO_FRONT_LENGTH_M * c, self.y_m + EGO_FRONT_LENGTH_M * s], -1)
+
+    def corners(self) -> np.ndarray:
+        """(N, 41, 4, 2) footprint corners, columns per :class:`CornerIndex`."""
+        return footprint_corners(self.x_m, self.y_m, self.heading_rad)
+
+
+def footprint_corners(x_m: np.ndarray, y_m: np.ndarray, heading_rad: np.ndarray) -> np.ndarray:
+    """(..., 4, 2) corners of the ego footprint for rear-axle poses of any shape (:class:`CornerIndex`
+    order)."""
+    c, s = np.cos(heading_rad), np.sin(heading_rad)
+    centre_x = x_m + EGO_REAR_AXLE_TO_CENTER_M * c
+    centre_y = y_m + EGO_REAR_AXLE_TO_CENTER_M * s
+    lon = np.array([EGO_HALF_LENGTH_M, -EGO_HALF_LENGTH_M, -EGO_HALF_LENGTH_M, EGO_HALF_LENGTH_M])
+    lat = np.array([EGO_HALF_WIDTH_M, EGO_HALF_WIDTH_M, -EGO_HALF_WIDTH_M, -EGO_HALF_WIDTH_M])
+    cx = centre_x[..., None] + c[..., None] * lon - s[..., None] * lat
+    cy = centre_y[..., None] + s[..., None] * lon + c[..., None] * lat
+    return np.stack([cx, cy], axis=-1)
+
+
+def _initial_dynamics(ego: EgoState) -> tuple[np.ndarray, np.ndarray]:
+    v0 = np.nan_to_num(np.asarray(ego.velocity_mps, dtype=np.float64))
+    a0 = np.nan_to_num(np.asarray(ego.acceleration_mps2, dtype=np.float64))
+    return v0, a0
+
+
+def simulate(candidates: np.ndarray, ego: EgoState) -> SimulatedStates:
+    """Simulate (N, 8, 3) ego-frame candidates from the ego's current state; see the module docstring."""
+    cand = np.asarray(candidates, dtype=np.float64)
+    if cand.ndim != 3 or cand.shape[1:] != (TRAJ_STEPS, 3):
+        raise ValueError(f"candidates must have shape (N, {TRAJ_STEPS}, 3), got {cand.shape}")
+    n = cand.shape[0]
+    op = min_jerk_operator()  # (4, 41, 11)
+    n_in = op.shape[2]
+    op_flat = op.reshape(-1, n_in).T  # (11, 4 * 41)
+    v0, a0 = _initial_dynamics(ego)
+    zeros = np.zeros((n, 1))
+
+    def axis(values: np.ndarray, vel0: float, acc0: float) -> np.ndarray:
+        inputs = np.concatenate(
+            [zeros, values, np.full((n, 1), vel0), np.full((n, 1), acc0)], axis=1
+        )  # (N, 11)
+        out = inputs @ op_flat  # (N, 4 * 41)
+        return out.reshape(n, 4, op.shape[1]).transpose(1, 0, 2)  # (4, N, 41): value, velocity, accel., jerk
+
+    px = axis(cand[:, :, 0], float(v0[0]), float(a0[0]))
+    py = axis(cand[:, :, 1], float(v0[1]), float(a0[1]))
+    speed = np.hypot(px[1], py[1])
+
+    # heading: interpolate the pose headings (unwrapped, the current heading is 0) ...
+    pose_heading = np.unwrap(np.concatenate([zeros, cand[:, :, 2]], axis=1), axis=1)
+    speed0 = float(np.hypot(v0[0], v0[1]))
+    yaw_rate0 = 0.0
+    if speed0 > HEADING_BLEND_HIGH_MPS:
+        yaw_rate0 = float(np.clip((v0[0] * a0[1] - v0[1] * a0[0]) / speed0**2, -1.0, 1.0))
+    h_interp = axis(pose_heading[:, 1:], yaw_rate0, 0.0)[0]
+    # ... and replace it by the direction of travel once the car moves
+    travel = np.arctan2(py[1], px[1])
+    reversing = (np.cos(h_interp) * px[1] + np.sin(h_interp) * py[1]) < 0.0
+    travel = np.where(reversing, travel + np.pi, travel)
+    w = smoothstep((speed - HEADING_BLEND_LOW_MPS) / (HEADING_BLEND_HIGH_MPS - HEADING_BLEND_LOW_MPS))
+    diff = np.mod(travel - h_interp + np.pi, 2.0 * np.pi) - np.pi
+    heading = h_interp + w * diff
+
+    c, s = np.cos(heading), np.sin(heading)
+
+    def lon(v: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return c * v + s * u
+
+    def lat(v: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return -s * v + c * u
+
+    nt = heading.shape[1]
+    yaw_rate = heading @ savgol_matrix(nt, *YAW_RATE_SAVGOL, deriv=1, delta=SIM_DT_S).T
+    yaw_accel = heading @ savgol_matrix(nt, *YAW_ACCEL_SAVGOL, deriv=2, delta=SIM_DT_S).T
+    return SimulatedStates(
+        x_m=px[0],
+        y_m=py[0],
+        heading_rad=heading,
+        speed_mps=speed,
+        lon_velocity_mps=lon(px[1], py[1]),
+        lat_velocity_mps=lat(px[1], py[1]),
+        lon_accel_mps2=lon(px[2], py[2]),
+        lat_accel_mps2=lat(px[2], py[2]),
+        lon_jerk_mps3=lon(px[3], py[3]),
+        lat_jerk_mps3=lat(px[3], py[3]),
+        yaw_rate_radps=yaw_rate,
+        yaw_accel_radps2=yaw_accel,
+    )
+
+
+__all__ = [
+    "CornerIndex",
+    "SimulatedStates",
+    "footprint_corners",
+    "min_jerk_operator",
+    "simulate",
+    "smoothstep",
+]

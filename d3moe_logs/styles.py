@@ -1,0 +1,638 @@
+"""The style pool: aggressive, normal and conservative reference trajectories per keyframe (paper §III-A).
+
+For a keyframe with a full 4 s future, **normal** is the logged future. The other two are synthesised from it,
+several candidates each, all scored in one call of :func:`d3moe_logs.scoring.score_trajectories`:
+
+- **aggressive** (rule ``speed_scale``): the logged speed profile scaled by 1.05-1.25, blended in over 1.5 or
+  2.5 s (so the first steps continue the car's present motion), re-parametrised by arc length along the logged
+  path and, past its end, along the lane centerline when the map has one (else along a circular arc with the
+  path's final curvature). Speeds are clipped by curvature (3 m/s^2 lateral acceleration, anticipated by
+  braking at 2 m/s^2), by a cap (25 m/s, or the logged maximum if higher) and by a 1 s time gap to the lead
+  agent.
+- **conservative**, an escalating cascade: (i) ``gap_keep`` -- the logged profile scaled by 0.6-0.9 with a 2
+  or 3 s time gap (+2 m) to the lead agent in the path's corridor; (ii) if no stage-(i) candidate is clean,
+  ``decel_centre`` -- a smooth deceleration towards 60 / 30 / 0 % of the current speed, never faster than the
+  logged profile, on the path moved onto the lane centerline when there is one; (iii) if still none is clean,
+  ``truncate`` -- the logged profile with a stop point short of the logged end (where braking at 1.5-3 m/s^2
+  from now would come to rest, and at 80 / 60 % of the logged distance), held for the rest of the horizon.
+  "Clean" means no at-fault collision, no drivable-area violation and TTC kept (NC = 1, DAC = 1 or absent,
+  TTC = 1). If no stage has a clean candidate, the best comfortable one of any stage is kept. The stage that
+  produced the kept trajectory is its ``rule``.
+
+Every candidate's speed is then driven by one jerk-limited tracker (acceleration within +2.0 / -3.5 m/s^2,
+jerk within 2 m/s^3, starting from the ego's current speed and acceleration) that also respects the lead agent
+and the stop point, so the candidates are smooth enough for NAVSIM's comfort filters.
+
+Every kept trajectory must pass the scorer's comfort bounds (the six NAVSIM bounds). Among the comfortable
+candidates of a style the highest PDMS wins; candidates within 0.02 PDMS of the best count as tied and the one
+that expresses the style most strongly (highest mean speed for aggressive, lowest for conservative) is kept.
+If no candidate is comfortable, milder fallbacks (scales 1.03-1.01 / 0.95-0.99 blended over 3.5 s) are tried
+and the rule gets a ``_fallback`` suffix. EP is normalised by the logged trajectory's own progress (NAVSIM's
+5 m threshold still applies), so "EP = 1" reads "at least the logged progress". The kept trajectory carries
+its scores, its kinematic features (:func:`d3moe_logs.kinematics.features_dict`) and the parameters that made it.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from d3moe_logs.contract import TRAJ_DT_S, TRAJ_STEPS, Style
+from d3moe_logs.geometry import global_to_local_se2, local_to_global_se2, wrap_angle
+from d3moe_logs.kinematics import Feature, features_dict, trajectory_features
+from d3moe_logs.maps import MapData
+from d3moe_logs.records import Agents, EgoState, StylePool, StyleTrajectory
+from d3moe_logs.scoring import (
+    AgentForecast,
+    ForecastColumn,
+    ScoreResult,
+    ScorerMode,
+    causal_forecast,
+    oracle_forecast,
+    score_trajectories,
+    simulate,
+)
+from d3moe_logs.scoring.constants import EGO_FRONT_LENGTH_M, EGO_HALF_WIDTH_M, SIM_DT_S
+from d3moe_logs.scoring.paths import Polyline, lane_reference_path
+from d3moe_logs.scoring.simulate import smoothstep
+
+log = logging.getLogger(__name__)
+
+AGGRESSIVE_SCALES = (1.05, 1.10, 1.15, 1.20, 1.25)
+AGGRESSIVE_BLEND_S = (1.5, 2.5)
+AGGRESSIVE_HEADWAY_S = 1.0
+CONSERVATIVE_SCALES = (0.9, 0.8, 0.7, 0.6)
+CONSERVATIVE_BLEND_S = 2.0
+CONSERVATIVE_HEADWAYS_S = (2.0, 3.0)
+DECEL_FINAL_FRACTIONS = (0.6, 0.3, 0.0)
+DECEL_PEAK_MPS2 = 2.0
+STOP_FRACTIONS = (0.8, 0.6)
+TRUNCATE_DECELS_MPS2 = (1.5, 2.0, 2.5, 3.0)
+FALLBACK_BLEND_S = 3.5
+AGGRESSIVE_FALLBACK_SCALES = (1.03, 1.02, 1.01)
+CONSERVATIVE_FALLBACK_SCALES = (0.95, 0.97, 0.99)
+LAT_ACCEL_LIMIT_MPS2 = 3.0
+CURVE_BRAKE_MPS2 = 2.0
+SPEED_CAP_MPS = 25.0
+MAX_ACCEL_MPS2 = 2.0
+MAX_DECEL_MPS2 = 3.5
+MAX_JERK_MPS3 = 2.0
+TRACKING_TIME_S = 0.4
+STOP_DECEL_MPS2 = 2.5
+STOP_APPROACH_S = 1.0
+HALT_RELEASE_MPS = 0.3
+STANDSTILL_GAP_M = 2.0
+PDMS_TIE = 0.02
+CENTRE_BLEND_MIN_M = 15.0
+KEYFRAME_DT_TOLERANCE_S = 0.1
+
+_DT = 0.05  # integration step of the speed profiles
+_T_FINE = np.arange(round(TRAJ_STEPS * TRAJ_DT_S / _DT) + 1) * _DT  # 0 .. 4 s
+_KNOT_IDX = np.round(np.arange(1, TRAJ_STEPS + 1) * TRAJ_DT_S / _DT).astype(int)
+_T_SIM = np.arange(round(TRAJ_STEPS * TRAJ_DT_S / SIM_DT_S) + 1) * SIM_DT_S
+
+
+# -- the path and its speed limits ---------------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class _Path:
+    """A path in the ego frame parametrised by arc length: the logged part, then an extension."""
+
+    s: np.ndarray  # (M,) strictly increasing, s[0] = 0 at the rear axle
+    xy: np.ndarray  # (M, 2)
+    heading: np.ndarray  # (M,) unwrapped
+    logged_end_m: float  # arc length where the logged part ends
+    extended_along_lane: bool
+
+    def at(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        sq = np.clip(s, 0.0, self.s[-1])
+        xy = np.stack([np.interp(sq, self.s, self.xy[:, 0]), np.interp(sq, self.s, self.xy[:, 1])], axis=-1)
+        return xy, np.interp(sq, self.s, self.heading)
+
+    def polyline(self) -> Polyline | None:
+        return Polyline.from_points(self.xy)
+
+    def curve_speed_limit(self) -> tuple[np.ndarray, np.ndarray]:
+        """(arc-length grid, speed limit): lateral acceleration bound, anticipated by a braking profile."""
+        grid = np.arange(0.0, self.s[-1] + 0.5, 0.5)
+        heading = np.interp(grid, self.s, self.heading)
+        if len(grid) < 3:
+            return grid, np.full(len(grid), np.inf)
+        kappa = np.abs(np.gradient(heading, grid))
+        kappa = np.convolve(kappa, np.ones(5) / 5.0, mode="same")  # 2.5 m moving average
+        limit = np.sqrt(LAT_ACCEL_LIMIT_MPS2 / np.maximum(kappa, 1e-6))
+        for i in range(len(grid) - 2, -1, -1):  # brake in time for the tighter bends ahead
+            limit[i] = min(
+                limit[i], np.sqrt(limit[i + 1] ** 2 + 2.0 * CURVE_BRAKE_MPS2 * (grid[i + 1] - grid[i]))
+            )
+        return grid, limit
+
+
+def _dedupe(s: np.ndarray, xy: np.ndarray, heading: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    keep = np.ones(len(s), dtype=bool)
+    keep[1:] = np.diff(s) > 1e-3
+    return s[keep], xy[keep], heading[keep]
+
+
+def _heading_of_points(xy: np.ndarray, fallback: float) -> np.ndarray:
+    if len(xy) < 2:
+        return np.full(len(xy), fallback)
+    d = np.gradient(xy, axis=0)
+    return np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
+
+
+def _build_path(
+    base_xy: np.ndarray, base_heading: np.ndarray, lane: Polyline | None, extension_m: float
+) -> _Path:
+    """The base points (ego frame) followed by an extension along ``lane`` or with the final curvature."""
+    seg = np.linalg.norm(np.diff(base_xy, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    s, xy, heading = _dedupe(s, base_xy, np.unwrap(base_heading))
+    s_end, end_xy, end_h = float(s[-1]), xy[-1], float(heading[-1])
+    u = np.arange(1.0, extension_m + 1.0, 1.0)
+    ext_xy: np.ndarray | None = None
+    along_lane = False
+    if lane is not None:
+        s_c, lat_c, h_c = lane.project(end_xy[None])
+        if abs(lat_c[0]) < 2.5 and abs(float(wrap_angle(end_h - h_c[0]))) < np.radians(45.0):
+            pts, hs = lane.interpolate(s_c[0] + u)
+            offset = lat_c[0] * (1.0 - smoothstep(u / 20.0))
+            ext_xy = pts + offset[:, None] * np.stack([-np.sin(hs), np.cos(hs)], axis=-1)
+            along_lane = True
+    if ext_xy is None:
+        kappa = 0.0
+        back = np.searchsorted(s, s_end - 5.0)
+        if s_end - s[back] > 1.0:
+            kappa = float(np.clip((heading[-1] - heading[back]) / (s_end - s[back]), -0.2, 0.2))
+        h = end_h + kappa * u
+        if abs(kappa) > 1e-6:
+            ext_xy = end_xy + np.stack(
+                [(np.sin(h) - np.sin(end_h)) / kappa, (np.cos(end_h) - np.cos(h)) / kappa], axis=-1
+            )
+        else:
+            ext_xy = end_xy + u[:, None] * np.array([np.cos(end_h), np.sin(end_h)])
+    ext_line = np.concatenate([end_xy[None], ext_xy])
+    ext_h = _heading_of_points(ext_line, end_h)
+    ext_h += 2.0 * np.pi * np.round((end_h - ext_h[0]) / (2.0 * np.pi))  # continue the unwrapped heading
+    ext_s = s_end + np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(ext_line, axis=0), axis=1))])
+    all_s, all_xy, all_h = _dedupe(
+        np.concatenate([s, ext_s[1:]]), np.concatenate([xy, ext_xy]), np.concatenate([heading, ext_h[1:]])
+    )
+    return _Path(all_s, all_xy, all_h, s_end, along_lane)
+
+
+def _recentred(base_xy: np.ndarray, lane: Polyline, blend_m: float) -> np.ndarray:
+    """``base_xy`` moved smoothly onto the lane centerline over ``blend_m`` of arc length (none at the
+    ego)."""
+    seg = np.linalg.norm(np.diff(base_xy, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    _, lat, h = lane.project(base_xy)
+    w = smoothstep(s / blend_m)
+    normal = np.stack([-np.sin(h), np.cos(h)], axis=-1)
+    return base_xy - (lat * w)[:, None] * normal
+
+
+def _lead(path: _Path, forecast: AgentForecast) -> tuple[np.ndarray, np.ndarray]:
+    """The nearest agent ahead in the path's corridor, on the fine time grid: (arc length of its rear, its
+    speed along the path); inf and 0 where there is none."""
+    line = path.polyline()
+    n_fine = len(_T_FINE)
+    if line is None or len(forecast) == 0:
+        return np.full(n_fine, np.inf), np.zeros(n_fine)
+    boxes = forecast.boxes  # (A, 41, 5)
+    s, lat, seg_heading = line.project(boxes[..., :2])  # (A, 41)
+    half = boxes[..., ForecastColumn.WIDTH] / 2.0 + EGO_HALF_WIDTH_M + 0.3
+    rear = s - boxes[..., ForecastColumn.LENGTH] / 2.0
+    inside = forecast.valid & (np.abs(lat) < half) & (s > 0.0) & (s < path.s[-1] - 1e-6)
+    rear = np.where(inside, rear, np.inf)
+    nearest = np.argmin(rear, axis=0)  # (41,)
+    cols = np.arange(rear.shape[1])
+    lead_s = rear[nearest, cols]
+    vel = forecast.velocities_mps[nearest, cols]  # (41, 2)
+    h = seg_heading[nearest, cols]
+    lead_v = np.maximum(vel[:, 0] * np.cos(h) + vel[:, 1] * np.sin(h), 0.0)
+    finite = np.isfinite(lead_s)
+    s_fine = np.interp(_T_FINE, _T_SIM, np.where(finite, lead_s, 1e9))
+    v_fine = np.interp(_T_FINE, _T_SIM, np.where(finite, lead_v, 0.0))
+    return np.where(s_fine > 1e8, np.inf, s_fine), v_fine
+
+
+@dataclass(frozen=True, eq=False)
+class _Candidate:
+    style: Style
+    rule: str
+    params: dict[str, float]
+    poses: np.ndarray  # (8, 3)
+    stage: int = 0  # conservative cascade stage (1, 2, 3); 0 otherwise
+    fallback: bool = False
+
+
+class _Scene:
+    """What every candidate of one keyframe shares: the logged motion, its path, the lane, the agents."""
+
+    def __init__(
+        self,
+        ego: EgoState,
+        logged: np.ndarray,
+        forecast: AgentForecast,
+        map_data: MapData | None,
+        pose: np.ndarray,
+    ) -> None:
+        sim = simulate(logged[None], ego)
+        self.forecast = forecast
+        self.lane: Polyline | None = None  # the lane centerline ahead, ego frame
+        if map_data is not None and map_data.lanes:
+            ref_world = local_to_global_se2(pose, logged)[:, :2]
+            found = lane_reference_path(map_data, pose, reference_world_xy=ref_world)
+            if found is not None:
+                self.lane = found[0].to_frame(pose)
+        v = np.nan_to_num(np.asarray(ego.velocity_mps, dtype=np.float64))
+        self.v0 = float(np.hypot(v[0], v[1]))
+        self.speed_log_fine = np.interp(_T_FINE, _T_SIM, sim.speed_mps[0])  # logged speed profile
+        self.base_xy = np.stack([sim.x_m[0], sim.y_m[0]], axis=-1)  # logged path at 10 Hz
+        self.base_heading = sim.heading_rad[0]
+
+    def path(self, *, centred: bool = False) -> _Path:
+        base = self.base_xy
+        heading = self.base_heading
+        if centred and self.lane is not None:
+            base = _recentred(base, self.lane, max(CENTRE_BLEND_MIN_M, 2.0 * self.v0))
+            heading = _heading_of_points(base, 0.0)
+            heading[0] = self.base_heading[0]
+        seg = np.linalg.norm(np.diff(base, axis=0), axis=1).sum()
+        return _build_path(base, heading, self.lane, extension_m=0.4 * seg + 20.0)
+
+    def retime(
+        self,
+        path: _Path,
+        targets: np.ndarray,
+        *,
+        headway_s: np.ndarray,
+        stop_m: np.ndarray | None = None,
+        stop_decel_mps2: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """(C, 8, 3) poses driving ``path`` at the speeds ``targets`` (C, len(_T_FINE)) within the limits.
+
+        The wanted speed at each step is the target capped by the speed cap, the curve limit at the current
+        arc length, the time gap to the lead agent and the stop point. A jerk-limited tracker (feed-forward of
+        the wanted speed's change plus a 0.4 s feedback) drives the *offset* from the logged speed profile to
+        the wanted offset, so an unconstrained target is met exactly, the logged motion (which starts at the
+        ego's current speed and acceleration) is kept where nothing asks otherwise, and a change of plan
+        (scaling, braking for a lead) comes in within the acceleration and jerk limits. Near a lead or a stop
+        point the wanted speed falls off linearly with the remaining room (an exponential approach), so the
+        car arrives without a jerk; once halted it stays until the wanted speed rises above 0.3 m/s.
+        """
+        c = targets.shape[0]
+        grid, curve_limit = path.curve_speed_limit()
+        cap = max(SPEED_CAP_MPS, float(self.speed_log_fine.max()))
+        lead, lead_speed = _lead(path, self.forecast)
+        stop = np.full(c, np.inf) if stop_m is None else np.maximum(stop_m, 0.0)
+        stop_decel = np.full(c, STOP_DECEL_MPS2) if stop_decel_mps2 is None else stop_decel_mps2
+        s = np.zeros(c)
+        v = np.full(c, self.v0)
+        s_hist = np.zeros((c, len(_T_FINE)))
+        wanted_prev: np.ndarray | None = None
+
+        def limit_by_room(
+            want: np.ndarray,
+            room: np.ndarray,
+            time_gap: np.ndarray | None,
+            decel: np.ndarray | float,
+            ahead_mps: float = 0.0,
+        ) -> np.ndarray:
+            # sqrt(v_ahead^2 + 2 b d + (b T)^2) - b T: fast enough to stop behind whatever is ahead if it
+            # braked at b, braking at (just under) b towards a standing obstacle, an exponential approach with
+            # time constant T in the last metres, and never a deceleration above b on the way
+            room = np.maximum(room, 0.0)
+            bt = decel * STOP_APPROACH_S
+            approach = np.sqrt(ahead_mps**2 + 2.0 * decel * room + bt * bt) - bt
+            if time_gap is not None:
+                approach = np.minimum(approach, room / time_gap)
+            return np.minimum(want, approach)
+
+        v_ref = self.speed_log_fine  # the logged profile: the tracker works on the offset from it
+        a_ref = np.gradient(v_ref, _DT)
+        offset = np.zeros(c)  # v - v_ref
+        a_off = np.zeros(c)  # its rate of change
+        stopped = np.zeros(c, dtype=bool)
+        for i in range(1, len(_T_FINE)):
+            want = np.minimum(np.minimum(targets[:, i], cap), np.interp(s, grid, curve_limit))
+            if np.isfinite(lead[i]):
+                room = lead[i] - s - EGO_FRONT_LENGTH_M - STANDSTILL_GAP_M
+                want = limit_by_room(want, room, headway_s, STOP_DECEL_MPS2, float(lead_speed[i]))
+            if stop_m is not None:
+                want = limit_by_room(want, stop - s, None, stop_decel)
+            want_off = want - v_ref[i]
+            feed = np.zeros(c) if wanted_prev is None else (want_off - wanted_prev) / _DT
+            wanted_prev = want_off
+            command = feed + (want_off - offset) / TRACKING_TIME_S
+            # the total acceleration stays within the limits (or at least no further out than the logged one)
+            command = np.clip(
+                command, min(-MAX_DECEL_MPS2 - a_ref[i], 0.0), max(MAX_ACCEL_MPS2 - a_ref[i], 0.0)
+            )
+            a_off = np.clip(command, a_off - MAX_JERK_MPS3 * _DT, a_off + MAX_JERK_MPS3 * _DT)
+            offset = offset + a_off * _DT
+            v_new = v_ref[i] + offset
+            stopped = (v_new <= 0.0) | (
+                stopped & (want < HALT_RELEASE_MPS)
+            )  # once halted, stay until released
+            offset = np.where(stopped, -v_ref[i], offset)
+            a_off = np.where(stopped, -a_ref[i], a_off)
+            v_new = np.where(stopped, 0.0, v_new)
+            s = np.minimum(s + 0.5 * (v + v_new) * _DT, stop)
+            v = v_new
+            s_hist[:, i] = s
+        s_knots = s_hist[:, _KNOT_IDX]  # (C, 8)
+        xy, heading = path.at(s_knots)
+        return np.concatenate([xy, wrap_angle(heading)[..., None]], axis=-1)
+
+
+# -- candidate families --------------------------------------------------------------------------------------
+def _blend(scale: float, blend_s: float) -> np.ndarray:
+    return 1.0 + (scale - 1.0) * smoothstep(_T_FINE / blend_s)
+
+
+def _aggressive(
+    scene: _Scene, scales: Sequence[float], blends: Sequence[float], fallback: bool
+) -> list[_Candidate]:
+    path = scene.path()
+    combos = [(a, b) for a in scales for b in blends]
+    targets = np.stack([scene.speed_log_fine * _blend(a, b) for a, b in combos])
+    poses = scene.retime(path, targets, headway_s=np.full(len(combos), AGGRESSIVE_HEADWAY_S))
+    rule = "speed_scale_fallback" if fallback else "speed_scale"
+    return [
+        _Candidate(
+            Style.AGGRESSIVE,
+            rule,
+            {
+                "scale": a,
+                "blend_s": b,
+                "headway_s": AGGRESSIVE_HEADWAY_S,
+                "extended_along_lane": float(path.extended_along_lane),
+            },
+            poses[k],
+            fallback=fallback,
+        )
+        for k, (a, b) in enumerate(combos)
+    ]
+
+
+def _gap_keep(scene: _Scene, scales: Sequence[float], blend_s: float, fallback: bool) -> list[_Candidate]:
+    path = scene.path()
+    combos = [(b, h) for b in scales for h in CONSERVATIVE_HEADWAYS_S]
+    targets = np.stack([scene.speed_log_fine * _blend(b, blend_s) for b, _ in combos])
+    poses = scene.retime(path, targets, headway_s=np.array([h for _, h in combos]))
+    rule = "gap_keep_fallback" if fallback else "gap_keep"
+    return [
+        _Candidate(
+            Style.CONSERVATIVE,
+            rule,
+            {"scale": b, "blend_s": blend_s, "headway_s": h},
+            poses[k],
+            stage=1,
+            fallback=fallback,
+        )
+        for k, (b, h) in enumerate(combos)
+    ]
+
+
+def _decel_centre(scene: _Scene) -> list[_Candidate]:
+    centred = scene.lane is not None
+    path = scene.path(centred=centred)
+    out_targets, params = [], []
+    for frac in DECEL_FINAL_FRACTIONS:
+        dv = scene.v0 * (1.0 - frac)
+        duration = max(1.5, 1.5 * dv / DECEL_PEAK_MPS2)
+        profile = scene.v0 - dv * smoothstep(_T_FINE / duration)
+        out_targets.append(np.minimum(profile, scene.speed_log_fine))
+        params.append(
+            {"final_speed_fraction": frac, "decel_s": duration, "centred": float(centred), "headway_s": 2.0}
+        )
+    poses = scene.retime(path, np.stack(out_targets), headway_s=np.full(len(params), 2.0))
+    return [
+        _Candidate(Style.CONSERVATIVE, "decel_centre", p, poses[k], stage=2) for k, p in enumerate(params)
+    ]
+
+
+def _truncate(scene: _Scene) -> list[_Candidate]:
+    """Stop early along the logged path: where braking at b (1.5-3 m/s^2) from now would stop the car, and at
+    80 / 60 % of the logged distance; only stops short of the logged end are truncations."""
+    path = scene.path()
+    logged_len = path.logged_end_m
+    options: list[tuple[float, float]] = []  # (stop distance, braking deceleration)
+    for b in TRUNCATE_DECELS_MPS2:
+        d = (
+            scene.v0**2 / (2.0 * b) + scene.v0 * STOP_APPROACH_S
+        )  # where the approach law from v0 comes to rest
+        if d < 0.95 * logged_len:
+            options.append((d, b))
+    options += [(f * logged_len, STOP_DECEL_MPS2) for f in STOP_FRACTIONS]
+    stops = np.array([d for d, _ in options])
+    decels = np.array([b for _, b in options])
+    targets = np.repeat(scene.speed_log_fine[None], len(options), axis=0)
+    poses = scene.retime(
+        path, targets, headway_s=np.full(len(options), 2.0), stop_m=stops, stop_decel_mps2=decels
+    )
+    fraction = stops / logged_len if logged_len > 1e-6 else np.zeros(len(options))
+    return [
+        _Candidate(
+            Style.CONSERVATIVE,
+            "truncate",
+            {"stop_distance_m": float(d), "stop_fraction": float(f), "stop_decel_mps2": float(b)},
+            poses[k],
+            stage=3,
+        )
+        for k, (d, f, b) in enumerate(zip(stops, fraction, decels))
+    ]
+
+
+# -- selection -----------------------------------------------------------------------------------------------
+def _clean(result: ScoreResult) -> np.ndarray:
+    dac_ok = np.isnan(result.dac) | (result.dac == 1.0)
+    return (result.nc == 1.0) & dac_ok & (result.ttc == 1.0)
+
+
+def _pick(idx: np.ndarray, result: ScoreResult, strength: np.ndarray) -> int:
+    """The index in ``idx`` with the best PDMS, ties (within PDMS_TIE) broken by the strongest style
+    expression."""
+    pdms = result.pdms[idx]
+    tied = idx[pdms >= pdms.max() - PDMS_TIE]
+    return int(tied[np.argmax(strength[tied])])
+
+
+def _to_style_trajectory(cand: _Candidate, scores: dict[str, float | None]) -> StyleTrajectory:
+    return StyleTrajectory(
+        style=cand.style,
+        poses=np.asarray(cand.poses, dtype=np.float64),
+        features=features_dict(cand.poses),
+        rule=cand.rule,
+        params=dict(cand.params),
+        scores=scores,
+    )
+
+
+def build_style_pool(
+    *,
+    token: str,
+    timestamp_ns: int,
+    ego: EgoState,
+    logged_future: np.ndarray,
+    forecast: AgentForecast,
+    map: MapData | None = None,  # (shadows the builtin: the converters' keyword)
+    world_pose_se2: np.ndarray | None = None,
+    scorer: ScorerMode = ScorerMode.ORACLE,
+) -> StylePool:
+    """The style pool of one keyframe; see the module docstring for how each style is made and chosen.
+
+    ``logged_future``: (8, 3) ego-frame poses of the logged next 4 s. ``forecast``: the agents as the scorer
+    sees them (build it with the mode named by ``scorer``, which is recorded in the pool). ``map`` is in world
+    coordinates; ``world_pose_se2`` places the ego in it (default ``ego.world_pose_se2``).
+    """
+    logged = np.asarray(logged_future, dtype=np.float64)
+    if logged.shape != (TRAJ_STEPS, 3):
+        raise ValueError(f"logged_future must have shape ({TRAJ_STEPS}, 3), got {logged.shape}")
+    if forecast.mode != scorer:
+        log.warning(
+            "style pool %s: forecast built in %s mode but scorer says %s", token, forecast.mode, scorer
+        )
+    pose = ego.world_pose_se2 if world_pose_se2 is None else np.asarray(world_pose_se2, dtype=np.float64)
+    use_map = map if map is not None and not map.is_empty else None
+    scene = _Scene(ego, logged, forecast, use_map, pose)
+
+    normal = _Candidate(Style.NORMAL, "logged", {}, logged)
+    aggressive = _aggressive(scene, AGGRESSIVE_SCALES, AGGRESSIVE_BLEND_S, fallback=False)
+    aggressive += _aggressive(scene, AGGRESSIVE_FALLBACK_SCALES, (FALLBACK_BLEND_S,), fallback=True)
+    conservative = _gap_keep(scene, CONSERVATIVE_SCALES, CONSERVATIVE_BLEND_S, fallback=False)
+    conservative += _decel_centre(scene) + _truncate(scene)
+    conservative += _gap_keep(scene, CONSERVATIVE_FALLBACK_SCALES, FALLBACK_BLEND_S, fallback=True)
+    pool = [normal, *aggressive, *conservative]
+    poses = np.stack([c.poses for c in pool])
+
+    def score(cands: np.ndarray, normaliser: float | None) -> ScoreResult:
+        return score_trajectories(
+            cands,
+            ego,
+            forecast,
+            map=use_map,
+            world_pose_se2=pose,
+            reference_poses=logged,
+            ep_normaliser_m=normaliser,
+        )
+
+    normal_progress = float(score(logged[None], None).progress_m[0])  # EP relative to the logged drive
+    result = score(poses, normal_progress)
+    rows = result.as_dicts()
+    mean_speed = trajectory_features(poses)[:, Feature.MEAN_SPEED_MPS]
+    comfortable = result.comfort == 1.0
+    clean = _clean(result)
+    is_agg = np.array([c.style is Style.AGGRESSIVE for c in pool])
+    is_con = np.array([c.style is Style.CONSERVATIVE for c in pool])
+    fallback = np.array([c.fallback for c in pool])
+    stage = np.array([c.stage for c in pool])
+
+    # aggressive: a comfortable regular candidate, else the first comfortable fallback, else the mildest one
+    agg_ok = np.flatnonzero(is_agg & ~fallback & comfortable)
+    if len(agg_ok):
+        agg_idx = _pick(agg_ok, result, mean_speed)
+    else:
+        fb = np.flatnonzero(is_agg & fallback)
+        fb_ok = fb[comfortable[fb]]
+        agg_idx = int(fb_ok[0]) if len(fb_ok) else int(fb[-1])
+        log.info(
+            "style pool %s: no aggressive candidate is comfortable; fallback scale %.2f",
+            token,
+            pool[agg_idx].params["scale"],
+        )
+        if not len(fb_ok):
+            log.warning("style pool %s: even the mildest aggressive fallback fails comfort", token)
+
+    # conservative: the first cascade stage with a clean comfortable candidate
+    con_idx = -1
+    for st in (1, 2, 3):
+        ok = np.flatnonzero(is_con & ~fallback & (stage == st) & comfortable & clean)
+        if len(ok):
+            con_idx = _pick(ok, result, -mean_speed)
+            break
+    if con_idx < 0:
+        ok = np.flatnonzero(is_con & ~fallback & comfortable)
+        if len(ok):
+            con_idx = _pick(ok, result, -mean_speed)
+            log.debug("style pool %s: no clean conservative candidate; best comfortable one kept", token)
+        else:
+            fb = np.flatnonzero(is_con & fallback)
+            fb_ok = fb[comfortable[fb]]
+            con_idx = int(fb_ok[0]) if len(fb_ok) else int(fb[-1])
+            log.info("style pool %s: no conservative candidate is comfortable; fallback", token)
+            if not len(fb_ok):
+                log.warning("style pool %s: even the mildest conservative fallback fails comfort", token)
+
+    trajectories = (
+        _to_style_trajectory(pool[agg_idx], rows[agg_idx]),
+        _to_style_trajectory(normal, rows[0]),
+        _to_style_trajectory(pool[con_idx], rows[con_idx]),
+    )
+    log.debug(
+        "style pool %s: aggressive %s %s, conservative %s %s",
+        token, pool[agg_idx].rule, pool[agg_idx].params, pool[con_idx].rule, pool[con_idx].params,
+    )  # fmt: skip
+    return StylePool(int(timestamp_ns), token, trajectories, scorer=str(scorer))
+
+
+def _has_full_future(ego_states: Sequence[EgoState], i: int) -> bool:
+    if i + TRAJ_STEPS >= len(ego_states):
+        return False
+    for k in range(1, TRAJ_STEPS + 1):
+        dt = (int(ego_states[i + k].timestamp_ns) - int(ego_states[i + k - 1].timestamp_ns)) * 1e-9
+        if abs(dt - TRAJ_DT_S) > KEYFRAME_DT_TOLERANCE_S:
+            return False
+    return True
+
+
+def style_pools_for_sequence(
+    ego_states: Sequence[EgoState],
+    agents: Sequence[Agents],
+    *,
+    map: MapData | None = None,  # (shadows the builtin: the converters' keyword)
+    scorer: ScorerMode = ScorerMode.ORACLE,
+) -> list[StylePool | None]:
+    """One style pool per keyframe of a log (2 Hz keyframes), None where there is no full 4 s future.
+
+    A frame has a full future when the 8 keyframes after it exist and follow each other at 0.5 s (+- 0.1 s).
+    The logged future and the forecasts (oracle: the next 8 keyframes' agents; causal: this frame's) are built
+    here.
+    """
+    if len(ego_states) != len(agents):
+        raise ValueError(f"{len(ego_states)} ego states but {len(agents)} agent frames")
+    mode = ScorerMode(scorer)
+    out: list[StylePool | None] = []
+    for i, ego in enumerate(ego_states):
+        if not _has_full_future(ego_states, i):
+            out.append(None)
+            continue
+        future_states = ego_states[i + 1 : i + 1 + TRAJ_STEPS]
+        logged = global_to_local_se2(ego.world_pose_se2, np.stack([e.world_pose_se2 for e in future_states]))
+        if mode is ScorerMode.ORACLE:
+            forecast = oracle_forecast(
+                agents[i], ego, [(e, a) for e, a in zip(future_states, agents[i + 1 : i + 1 + TRAJ_STEPS])]
+            )
+        else:
+            forecast = causal_forecast(agents[i])
+        out.append(
+            build_style_pool(
+                token=ego.token,
+                timestamp_ns=ego.timestamp_ns,
+                ego=ego,
+                logged_future=logged,
+                forecast=forecast,
+                map=map,
+                scorer=mode,
+            )
+        )
+    built = sum(p is not None for p in out)
+    log.info("style pools: %d of %d keyframes (the rest lack a full 4 s future)", built, len(out))
+    return out
+
+
+__all__ = ["build_style_pool", "style_pools_for_sequence"]

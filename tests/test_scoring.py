@@ -1,0 +1,370 @@
+"""The PDM-like scorer: hand-computed scenes, NAVSIM's filters, forecasts, and order invariance."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from d3moe_logs.maps import Lane, MapData, Polygon
+from d3moe_logs.records import Agents, EgoState
+from d3moe_logs.scoring import (
+    SCORE_KEYS,
+    ForecastColumn,
+    ScorerMode,
+    causal_forecast,
+    oracle_forecast,
+    score_trajectories,
+    simulate,
+)
+from d3moe_logs.scoring.constants import SIM_STEPS
+from d3moe_logs.scoring.metrics import ComfortCheck, boxes_overlap, comfort_checks
+from d3moe_logs.scoring.savgol import savgol_matrix
+
+T = np.arange(1, 9) * 0.5  # the 8 pose times
+
+
+def ego_state(
+    speed: float = 10.0,
+    *,
+    accel: float = 0.0,
+    x: float = 0.0,
+    y: float = 0.0,
+    heading: float = 0.0,
+    t_s: float = 0.0,
+) -> EgoState:
+    q = (math.cos(heading / 2), 0.0, 0.0, math.sin(heading / 2))
+    return EgoState("tok", int(t_s * 1e9), (x, y, 0.0), q, heading, (speed, 0.0), (accel, 0.0), (0, 1, 0, 0))
+
+
+def constant_speed(speed: float, *, y: float = 0.0) -> np.ndarray:
+    return np.stack([speed * T, np.full(8, y), np.zeros(8)], axis=-1)
+
+
+def agents(*rows: tuple[float, float, float, float, float, str]) -> Agents:
+    """Agents from (x, y, yaw, vx, vy, class) in the ego frame; cars are 4.6 x 1.9 m, others 0.6 x 0.6 m."""
+    boxes, vel, names = [], [], []
+    for x, y, yaw, vx, vy, name in rows:
+        length, width = (4.6, 1.9) if name == "vehicle" else (0.6, 0.6)
+        boxes.append([x, y, 0.0, length, width, 1.6, yaw])
+        vel.append([vx, vy, 0.0])
+        names.append(name)
+    return Agents(
+        0,
+        np.array(boxes).reshape(-1, 7),
+        tuple(names),
+        np.array(vel).reshape(-1, 3),
+        tuple(f"id{i}" for i in range(len(names))),
+    )
+
+
+def two_lane_road(*, oncoming: bool = False) -> MapData:
+    """Lanes along world x: ``ego`` at y = 0 and ``left`` at y = 3.5 (``left`` runs backwards if
+    ``oncoming``)."""
+    xs = np.linspace(-100.0, 200.0, 31)
+    ego_lane = Lane("ego", np.stack([xs, np.zeros_like(xs)], axis=-1), 3.5)
+    left_pts = np.stack([xs, np.full_like(xs, 3.5)], axis=-1)
+    left = Lane("left", left_pts[::-1] if oncoming else left_pts, 3.5)
+    area = Polygon(np.array([[-100.0, -1.75], [200.0, -1.75], [200.0, 5.25], [-100.0, 5.25]]))
+    return MapData(drivable=(area,), lanes=(ego_lane, left), name="road")
+
+
+def lane_change(to_y: float, duration_s: float = 2.0, speed: float = 10.0) -> np.ndarray:
+    u = np.clip(T / duration_s, 0.0, 1.0)
+    y = to_y * (10 * u**3 - 15 * u**4 + 6 * u**5)
+    dy = to_y * (30 * u**2 - 60 * u**3 + 30 * u**4) / duration_s
+    return np.stack([speed * T, y, np.arctan2(dy, speed)], axis=-1)
+
+
+# -- NC ------------------------------------------------------------------------------------------------------
+def test_head_on_overlap_is_an_at_fault_collision() -> None:
+    ego = ego_state(10.0)
+    oncoming = causal_forecast(agents((40.0, 0.0, math.pi, -10.0, 0.0, "vehicle")))
+    r = score_trajectories(constant_speed(10.0)[None], ego, oncoming)
+    assert r.nc[0] == 0.0 and r.pdms[0] == 0.0
+
+
+def test_rear_end_by_an_agent_from_behind_is_not_at_fault() -> None:
+    ego = ego_state(10.0)
+    chaser = causal_forecast(agents((-12.0, 0.0, 0.0, 16.0, 0.0, "vehicle")))
+    r = score_trajectories(constant_speed(10.0)[None], ego, chaser)
+    assert r.nc[0] == 1.0
+
+
+def test_collision_while_the_ego_stands_still_is_not_at_fault() -> None:
+    ego = ego_state(0.0)
+    reversing_into_us = causal_forecast(agents((15.0, 0.0, 0.0, -5.0, 0.0, "vehicle")))
+    r = score_trajectories(np.zeros((1, 8, 3)), ego, reversing_into_us)
+    assert r.nc[0] == 1.0
+
+
+def test_driving_into_a_stopped_car_or_a_cone() -> None:
+    ego = ego_state(10.0)
+    parked = causal_forecast(agents((25.0, 0.0, 0.0, 0.0, 0.0, "vehicle")))
+    cone = causal_forecast(agents((25.0, 0.0, 0.0, 0.0, 0.0, "traffic_cone")))
+    cand = constant_speed(10.0)[None]
+    assert score_trajectories(cand, ego, parked).nc[0] == 0.0  # stopped track: at fault, an agent
+    assert score_trajectories(cand, ego, cone).nc[0] == 0.5  # static object: 0.5
+
+
+def test_lateral_collision_counts_without_a_map_but_not_inside_ones_own_lane() -> None:
+    """A car drifting into the ego's left flank: NAVSIM blames the ego only if it straddles lanes or is
+    off-road."""
+    ego = ego_state(10.0)
+    drifter = causal_forecast(agents((1.5, 3.0, 0.0, 10.0, -1.0, "vehicle")))
+    cand = constant_speed(10.0)[None]
+    no_map = score_trajectories(cand, ego, drifter)
+    with_map = score_trajectories(cand, ego, drifter, map=two_lane_road())
+    assert no_map.nc[0] == 0.0
+    assert with_map.nc[0] == 1.0
+
+
+def test_boxes_overlap_by_separating_axes() -> None:
+    # two unit squares: touching corners overlap, a rotated square clears a corner gap
+    assert boxes_overlap(0.0, 0.0, 0.0, 0.5, 0.5, 1.0, 1.0, 0.0, 0.5, 0.5)
+    assert not boxes_overlap(0.0, 0.0, 0.0, 0.5, 0.5, 1.2, 1.2, 0.0, 0.5, 0.5)
+    assert not boxes_overlap(
+        0.0, 0.0, 0.0, 0.5, 0.5, 1.2, 1.2, math.pi / 4, 0.5, 0.5
+    )  # diamond edge x + y = 1.69
+    assert boxes_overlap(
+        0.0, 0.0, 0.0, 0.5, 0.5, 1.1, 0.0, math.pi / 4, 0.5, 0.5
+    )  # diamond tip reaches x = 0.39
+
+
+# -- TTC, comfort, EP ----------------------------------------------------------------------------------------
+def test_ttc_fires_for_an_agent_closing_ahead_but_not_a_far_one() -> None:
+    """Ego at 10 m/s brakes to the speed of a 5 m/s lead 4.65 m ahead (bumper to bumper) and stops closing
+    0.9 m short: no collision, but projected 0.9 s ahead at its current speed it would hit the lead's
+    future box."""
+    ego = ego_state(10.0)
+    x = np.where(T <= 1.5, 10.0 * T - 0.5 * (5.0 / 1.5) * T**2, 11.25 + 5.0 * (T - 1.5))
+    cand = np.stack([x, np.zeros(8), np.zeros(8)], axis=-1)[None]
+    close = causal_forecast(agents((11.0, 0.0, 0.0, 5.0, 0.0, "vehicle")))
+    far = causal_forecast(agents((40.0, 0.0, 0.0, 5.0, 0.0, "vehicle")))
+    r_close = score_trajectories(cand, ego, close)
+    assert r_close.nc[0] == 1.0 and r_close.ttc[0] == 0.0
+    assert score_trajectories(cand, ego, far).ttc[0] == 1.0
+    same_speed = causal_forecast(agents((12.0, 0.0, 0.0, 10.0, 0.0, "vehicle")))  # close but not closing
+    assert score_trajectories(constant_speed(10.0)[None], ego, same_speed).ttc[0] == 1.0
+
+
+def test_hard_brake_fails_comfort_and_cruising_passes() -> None:
+    ego = ego_state(10.0)
+    x = np.where(T < 1.5, 10.0 * T - 0.5 * (10.0 / 1.5) * T**2, 7.5)  # 10 -> 0 m/s in 1.5 s: -6.7 m/s^2
+    brake = np.stack([x, np.zeros(8), np.zeros(8)], axis=-1)
+    r = score_trajectories(np.stack([brake, constant_speed(10.0)]), ego, causal_forecast(Agents.empty(0)))
+    assert r.comfort.tolist() == [0.0, 1.0]
+    checks = comfort_checks(simulate(brake[None], ego))
+    assert not checks[0, ComfortCheck.LON_ACCEL]
+
+
+def test_progress_of_a_stopped_candidate_is_zero_against_a_moving_reference() -> None:
+    ego = ego_state(0.0)
+    go = np.stack([0.5 * 2.0 * T**2, np.zeros(8), np.zeros(8)], axis=-1)  # 2 m/s^2 from rest: 16 m
+    stay = np.zeros((8, 3))
+    none = causal_forecast(Agents.empty(0))
+    r = score_trajectories(np.stack([go, stay]), ego, none, reference_poses=go)
+    assert r.progress_m[0] == pytest.approx(16.0, abs=1e-6)
+    assert r.progress_m[1] == pytest.approx(0.0, abs=1e-6)
+    assert r.ep.tolist() == [1.0, 0.0] and r.ep_normaliser_m == pytest.approx(16.0)
+    # the normaliser is an argument: a longer reference lowers EP; one of 5 m or less gives EP = 1 to all
+    r2 = score_trajectories(np.stack([go, stay]), ego, none, reference_poses=go, ep_normaliser_m=32.0)
+    assert r2.ep[0] == pytest.approx(0.5) and r2.ep_normaliser_m == 32.0
+    r3 = score_trajectories(np.stack([go, stay]), ego, none, reference_poses=go, ep_normaliser_m=5.0)
+    assert r3.ep.tolist() == [1.0, 1.0]
+
+
+def test_pdms_formula_and_absent_map_subscores() -> None:
+    ego = ego_state(10.0)
+    lead = causal_forecast(
+        agents((14.0, 0.0, 0.0, 10.0, 0.0, "vehicle"), (30.0, 3.0, 0.0, 0.0, 0.0, "barrier"))
+    )
+    cands = np.stack([constant_speed(10.0), constant_speed(8.0), lane_change(3.5), constant_speed(12.0)])
+    r = score_trajectories(cands, ego, lead, reference_poses=constant_speed(10.0))
+    assert not r.has_map
+    assert np.isnan(r.dac).all() and np.isnan(r.ddc).all() and np.isnan(r.lk).all()
+    np.testing.assert_allclose(r.pdms, r.nc * (5 * r.ep + 5 * r.ttc + 2 * r.comfort) / 12)
+    for row in r.as_dicts():
+        assert tuple(row) == SCORE_KEYS
+        assert row["dac"] is None and row["ddc"] is None and row["lk"] is None
+    m = score_trajectories(cands, ego, lead, map=two_lane_road(), reference_poses=constant_speed(10.0))
+    assert m.has_map and not np.isnan(m.dac).any()
+    np.testing.assert_allclose(m.pdms, m.nc * m.dac * (5 * m.ep + 5 * m.ttc + 2 * m.comfort) / 12)
+
+
+# -- map subscores -------------------------------------------------------------------------------------------
+def test_dac_fails_a_trajectory_leaving_the_map_polygon() -> None:
+    ego = ego_state(10.0)
+    road = two_lane_road()
+    r = score_trajectories(
+        np.stack([constant_speed(10.0), lane_change(3.5), lane_change(-4.0)]),
+        ego,
+        causal_forecast(Agents.empty(0)),
+        map=road,
+    )
+    assert r.dac.tolist() == [1.0, 1.0, 0.0]
+
+
+def test_map_subscores_follow_the_world_pose() -> None:
+    """The same road rotated and shifted in the world gives the same scores when the ego is placed on it."""
+    heading, origin = 0.7, np.array([120.0, -40.0])
+    c, s = math.cos(heading), math.sin(heading)
+    rot = np.array([[c, -s], [s, c]])
+    base = two_lane_road()
+
+    def moved(pts: np.ndarray) -> np.ndarray:
+        return pts @ rot.T + origin
+
+    road = MapData(
+        drivable=tuple(Polygon(moved(p.exterior)) for p in base.drivable),
+        lanes=tuple(Lane(lane.id, moved(lane.centerline), lane.width_m) for lane in base.lanes),
+    )
+    ego = ego_state(10.0, x=origin[0], y=origin[1], heading=heading)
+    cands = np.stack([constant_speed(10.0), lane_change(-4.0)])
+    r = score_trajectories(cands, ego, causal_forecast(Agents.empty(0)), map=road)
+    assert r.dac.tolist() == [1.0, 0.0] and r.progress_reference == "lane"
+
+
+def test_ddc_penalises_driving_in_the_oncoming_lane() -> None:
+    ego = ego_state(10.0)
+    r = score_trajectories(
+        np.stack([constant_speed(10.0), lane_change(3.5, duration_s=1.0)]),
+        ego,
+        causal_forecast(Agents.empty(0)),
+        map=two_lane_road(oncoming=True),
+    )
+    assert r.ddc.tolist() == [1.0, 0.0]
+    same_direction = score_trajectories(
+        lane_change(3.5, duration_s=1.0)[None], ego, causal_forecast(Agents.empty(0)), map=two_lane_road()
+    )
+    assert same_direction.ddc[0] == 1.0
+
+
+def test_lane_keeping_fails_after_two_seconds_off_the_centerline() -> None:
+    ego = ego_state(10.0)
+    offset = lane_change(1.2, duration_s=1.0)  # 1.2 m off the centerline from 1 s on: 3 s outside 0.5 m
+    change = lane_change(3.5, duration_s=2.0)  # a lane change leaves the reference centerline for good
+    r = score_trajectories(
+        np.stack([constant_speed(10.0), offset]), ego, causal_forecast(Agents.empty(0)), map=two_lane_road()
+    )
+    assert r.lk.tolist() == [1.0, 0.0]
+    assert (
+        score_trajectories(change[None], ego, causal_forecast(Agents.empty(0)), map=two_lane_road()).lk[0]
+        == 0.0
+    )
+
+
+# -- simulation and filters ----------------------------------------------------------------------------------
+def test_savgol_matrices_match_scipy() -> None:
+    signal = pytest.importorskip("scipy.signal")
+    for window, poly, deriv in [(8, 2, 0), (15, 2, 1), (5, 2, 1), (5, 3, 2)]:
+        expected = signal.savgol_filter(np.eye(SIM_STEPS), window, poly, deriv=deriv, delta=0.1, axis=0)
+        np.testing.assert_allclose(savgol_matrix(SIM_STEPS, window, poly, deriv, 0.1), expected, atol=1e-9)
+
+
+def test_simulation_passes_through_the_poses_from_the_current_state() -> None:
+    ego = ego_state(8.0, accel=1.0)
+    cand = np.stack([8.0 * T + 0.5 * T**2, 0.1 * T**2, np.arctan2(0.2 * T, 8.0 + T)], axis=-1)
+    s = simulate(cand[None], ego)
+    np.testing.assert_allclose(s.x_m[0, 5::5], cand[:, 0], atol=1e-9)
+    np.testing.assert_allclose(s.y_m[0, 5::5], cand[:, 1], atol=1e-9)
+    assert s.speed_mps[0, 0] == pytest.approx(8.0) and s.lon_accel_mps2[0, 0] == pytest.approx(1.0)
+
+
+# -- forecasts -----------------------------------------------------------------------------------------------
+def test_causal_forecast_moves_agents_at_constant_velocity() -> None:
+    f = causal_forecast(agents((10.0, 2.0, 0.3, 3.0, -1.0, "vehicle"), (5.0, 5.0, 0.0, 2.0, 0.0, "barrier")))
+    assert f.mode is ScorerMode.CAUSAL and f.valid.all()
+    assert f.boxes[0, -1, ForecastColumn.X] == pytest.approx(22.0)
+    assert f.boxes[0, -1, ForecastColumn.Y] == pytest.approx(-2.0)
+    assert f.boxes[1, -1, ForecastColumn.X] == pytest.approx(5.0)  # a static object does not move
+    assert f.is_vehicle.tolist() == [True, False] and f.is_static.tolist() == [False, True]
+
+
+def test_oracle_forecast_moves_future_frames_into_the_current_ego_frame() -> None:
+    """The ego drives 10 m/s along world x, turned by 0.5 rad; a parked car stays put in the world. Each
+    future frame gives it in that frame's own ego coordinates; the forecast must find it fixed in the
+    current frame."""
+    heading = 0.5
+    c, s = math.cos(heading), math.sin(heading)
+    world_car = np.array([30.0 * c, 30.0 * s])
+    frames = []
+    for k in range(9):
+        pos = np.array([5.0 * k * c, 5.0 * k * s])
+        rel = world_car - pos
+        local = (c * rel[0] + s * rel[1], -s * rel[0] + c * rel[1])
+        ego_k = ego_state(10.0, x=pos[0], y=pos[1], heading=heading, t_s=0.5 * k)
+        seen = k <= 4  # the car is last seen at 2 s
+        ag = (
+            agents((local[0], local[1], 0.0, 0.0, 0.0, "vehicle"))
+            if seen
+            else Agents.empty(int(0.5 * k * 1e9))
+        )
+        frames.append((ego_k, ag))
+    f = oracle_forecast(frames[0][1], frames[0][0], frames[1:])
+    assert f.mode is ScorerMode.ORACLE and len(f) == 1
+    valid = f.valid[0]
+    assert valid[:21].all() and not valid[21:].any()
+    np.testing.assert_allclose(f.boxes[0, :21, ForecastColumn.X], 30.0, atol=1e-9)
+    np.testing.assert_allclose(f.boxes[0, :21, ForecastColumn.Y], 0.0, atol=1e-9)
+
+
+def test_oracle_forecast_interpolates_each_track_at_10_hz() -> None:
+    frames = []
+    for k in range(9):
+        ego_k = ego_state(0.0, t_s=0.5 * k)
+        frames.append((ego_k, agents((10.0 + 2.0 * k, 0.0, 0.0, 4.0, 0.0, "vehicle"))))
+    f = oracle_forecast(frames[0][1], frames[0][0], frames[1:])
+    np.testing.assert_allclose(f.boxes[0, :, ForecastColumn.X], 10.0 + 4.0 * np.arange(41) * 0.1, atol=1e-9)
+    assert f.valid.all()
+
+
+# -- properties ----------------------------------------------------------------------------------------------
+_SCENE_AGENTS = agents(
+    (18.0, 0.0, 0.0, 6.0, 0.0, "vehicle"),
+    (10.0, 3.5, 0.0, 11.0, 0.0, "vehicle"),
+    (35.0, -3.5, math.pi, -9.0, 0.0, "vehicle"),
+    (25.0, 5.0, 0.0, 0.0, 0.0, "traffic_cone"),
+)
+
+
+@st.composite
+def candidate_sets(draw: st.DrawFn) -> np.ndarray:
+    n = draw(st.integers(min_value=1, max_value=6))
+    out = []
+    for _ in range(n):
+        accel = draw(st.floats(-4.0, 2.5))
+        kappa = draw(st.floats(-0.05, 0.05))
+        s = np.maximum.accumulate(np.maximum(10.0 * T + 0.5 * accel * T**2, 0.0))
+        h = kappa * s
+        x = np.sin(h) / kappa if abs(kappa) > 1e-6 else s
+        y = (1.0 - np.cos(h)) / kappa if abs(kappa) > 1e-6 else np.zeros(8)
+        out.append(np.stack([x, y, h], axis=-1))
+    return np.stack(out)
+
+
+@settings(max_examples=20, deadline=None)
+@given(cands=candidate_sets(), seed=st.integers(0, 2**16))
+def test_scores_do_not_depend_on_candidate_order(cands: np.ndarray, seed: int) -> None:
+    ego = ego_state(10.0)
+    f = causal_forecast(_SCENE_AGENTS)
+    road = two_lane_road(oncoming=True)
+    perm = np.random.default_rng(seed).permutation(len(cands))
+    a = score_trajectories(cands, ego, f, map=road)
+    b = score_trajectories(cands[perm], ego, f, map=road)
+    for key in ("nc", "dac", "ddc", "lk", "ep", "ttc", "comfort", "pdms", "progress_m"):
+        np.testing.assert_allclose(getattr(b, key), getattr(a, key)[perm], atol=1e-12, err_msg=key)
+    assert a.ep_normaliser_m == pytest.approx(b.ep_normaliser_m)
+
+
+@settings(max_examples=20, deadline=None)
+@given(cands=candidate_sets(), copies=st.integers(2, 4))
+def test_identical_candidates_score_identically(cands: np.ndarray, copies: int) -> None:
+    ego = ego_state(10.0)
+    repeated = np.repeat(cands[:1], copies, axis=0)
+    r = score_trajectories(np.concatenate([repeated, cands]), ego, causal_forecast(_SCENE_AGENTS))
+    rows = r.as_dicts()
+    assert all(row == rows[0] for row in rows[:copies])

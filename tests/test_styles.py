@@ -1,0 +1,208 @@
+"""The style pool on hand-made sequences: ordering of the styles, comfort, rules, the conservative cascade."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import numpy as np
+import pytest
+
+from d3moe_logs.contract import Style
+from d3moe_logs.geometry import yaw_to_quat_wxyz
+from d3moe_logs.kinematics import FEATURE_NAMES
+from d3moe_logs.maps import Lane, MapData, Polygon
+from d3moe_logs.records import Agents, EgoState, StylePool
+from d3moe_logs.scoring import ScorerMode, causal_forecast, score_trajectories
+from d3moe_logs.styles import build_style_pool, style_pools_for_sequence
+
+Pose = tuple[float, float, float]
+
+
+def sequence(
+    pose_at: Callable[[float], Pose],
+    *,
+    n: int = 16,
+    speed: float = 10.0,
+    lateral_accel: float = 0.0,
+    agents_at: Callable[[float, Pose], Agents] | None = None,
+) -> tuple[list[EgoState], list[Agents]]:
+    """Keyframes at 2 Hz of an ego at constant ``speed`` along ``pose_at(t) -> (x, y, heading)`` (world)."""
+    egos, agents = [], []
+    for i in range(n):
+        t = 0.5 * i
+        x, y, h = pose_at(t)
+        ts = int(round(t * 1e9))
+        qw, qx, qy, qz = (float(v) for v in yaw_to_quat_wxyz(h))
+        q = (qw, qx, qy, qz)
+        egos.append(
+            EgoState(f"tok{i}", ts, (x, y, 0.0), q, h, (speed, 0.0), (0.0, lateral_accel), (0, 1, 0, 0))
+        )
+        agents.append(Agents.empty(ts) if agents_at is None else agents_at(t, (x, y, h)))
+    return egos, agents
+
+
+def straight(speed: float = 10.0) -> Callable[[float], Pose]:
+    return lambda t: (speed * t, 0.0, 0.0)
+
+
+def arc(speed: float, radius: float) -> Callable[[float], Pose]:
+    def pose(t: float) -> Pose:
+        th = speed * t / radius
+        return (radius * math.sin(th), radius * (1.0 - math.cos(th)), th)
+
+    return pose
+
+
+def mean_speed(pool: StylePool, style: Style) -> float:
+    return pool[style].features["mean_speed_mps"]
+
+
+def check_pool(pool: StylePool, ego: EgoState, *, map_data: MapData | None = None) -> None:
+    """What every pool must satisfy: rules, features, comfort of the kept trajectories (re-scored)."""
+    agg, normal, con = pool.trajectories
+    assert normal.rule == "logged" and normal.params == {}
+    assert agg.rule.startswith("speed_scale") and 1.0 < agg.params["scale"] <= 1.25
+    assert con.rule.split("_fallback")[0] in {"gap_keep", "decel_centre", "truncate"}
+    for tr in pool.trajectories:
+        assert tuple(tr.features) == FEATURE_NAMES
+        assert tr.scores["c"] == 1.0, f"{tr.style.label} fails comfort"
+    rescored = score_trajectories(pool.poses(), ego, causal_forecast(Agents.empty(0)), map=map_data)
+    assert rescored.comfort.tolist() == [1.0, 1.0, 1.0]
+
+
+def test_straight_road_orders_the_styles_by_speed_and_marks_frames_without_a_future() -> None:
+    egos, agents = sequence(straight())
+    pools = style_pools_for_sequence(egos, agents)
+    assert len(pools) == 16
+    assert all(p is not None for p in pools[:8]) and all(p is None for p in pools[8:])
+    for ego, pool in zip(egos, pools):
+        if pool is None:
+            continue
+        assert pool.token == ego.token and pool.timestamp_ns == ego.timestamp_ns and pool.scorer == "oracle"
+        check_pool(pool, ego)
+        assert (
+            mean_speed(pool, Style.AGGRESSIVE)
+            > mean_speed(pool, Style.NORMAL)
+            > mean_speed(pool, Style.CONSERVATIVE)
+        )
+        np.testing.assert_allclose(pool[Style.NORMAL].poses[:, 0], 10.0 * np.arange(1, 9) * 0.5, atol=1e-9)
+        assert pool[Style.CONSERVATIVE].rule == "gap_keep"  # nothing in the way: the first stage is clean
+
+
+def test_curve_clips_the_aggressive_speed_by_lateral_acceleration() -> None:
+    radius, speed = 40.0, 10.0  # 2.5 m/s^2 logged; 1.25 x would be 3.9 m/s^2, above the 3 m/s^2 limit
+    egos, agents = sequence(arc(speed, radius), speed=speed, lateral_accel=speed**2 / radius)
+    pools = style_pools_for_sequence(egos, agents)
+    for ego, pool in zip(egos, pools):
+        if pool is None:
+            continue
+        check_pool(pool, ego)
+        assert (
+            mean_speed(pool, Style.AGGRESSIVE)
+            > mean_speed(pool, Style.NORMAL)
+            > mean_speed(pool, Style.CONSERVATIVE)
+        )
+        assert mean_speed(pool, Style.AGGRESSIVE) <= math.sqrt(3.0 * radius) + 0.3
+        # the aggressive path keeps turning with the final curvature past the logged end
+        assert (
+            pool[Style.AGGRESSIVE].features["net_heading_change_rad"]
+            > pool[Style.NORMAL].features["net_heading_change_rad"]
+        )
+
+
+def test_lead_vehicle_keeps_every_style_collision_free() -> None:
+    def lead(t: float, ego: Pose) -> Agents:  # a car 25 m ahead at the ego's speed, given in the ego frame
+        return Agents(
+            int(round(t * 1e9)),
+            np.array([[25.0 + 10.0 * t - ego[0], 0.0, 0.0, 4.6, 1.9, 1.6, 0.0]]),
+            ("vehicle",),
+            np.array([[10.0, 0.0, 0.0]]),
+            ("lead",),
+        )
+
+    egos, agents = sequence(straight(), agents_at=lead)
+    pool = style_pools_for_sequence(egos, agents)[0]
+    assert pool is not None
+    check_pool(pool, egos[0])
+    for tr in pool.trajectories:
+        assert tr.scores["nc"] == 1.0 and tr.scores["ttc"] == 1.0, tr.style.label
+    assert (
+        mean_speed(pool, Style.AGGRESSIVE)
+        > mean_speed(pool, Style.NORMAL)
+        > mean_speed(pool, Style.CONSERVATIVE)
+    )
+
+
+def _road(*, end_x: float = 400.0, half_width: float = 5.0, lanes: bool = True) -> MapData:
+    xs = np.linspace(-100.0, end_x, 26)
+    lane = (Lane("ego", np.stack([xs, np.zeros_like(xs)], axis=-1), 3.8),) if lanes else ()
+    area = Polygon(
+        np.array([[-100.0, -half_width], [end_x, -half_width], [end_x, half_width], [-100.0, half_width]])
+    )
+    return MapData(drivable=(area,), lanes=lane, name="road")
+
+
+def test_with_a_map_the_aggressive_path_is_extended_along_the_lane() -> None:
+    road = _road()
+    egos, agents = sequence(straight())
+    pools = style_pools_for_sequence(egos, agents, map=road)
+    pool = pools[0]
+    assert pool is not None
+    check_pool(pool, egos[0], map_data=road)
+    assert pool[Style.AGGRESSIVE].params["extended_along_lane"] == 1.0
+    assert all(pool[s].scores["dac"] == 1.0 and pool[s].scores["lk"] == 1.0 for s in Style)
+
+
+def test_conservative_cascade_centres_in_the_lane_when_the_logged_path_leaves_the_road() -> None:
+    def drift(t: float) -> Pose:  # 1.2 m to the left over 2 s: the left corners leave a 3.8 m wide road
+        u = min(t / 2.0, 1.0)
+        return (10.0 * t, 1.2 * (10 * u**3 - 15 * u**4 + 6 * u**5), 0.0)
+
+    road = _road(half_width=1.9)
+    egos, agents = sequence(drift)
+    pool = style_pools_for_sequence(egos, agents, map=road)[0]
+    assert pool is not None
+    assert pool[Style.NORMAL].scores["dac"] == 0.0
+    con = pool[Style.CONSERVATIVE]
+    assert con.rule == "decel_centre" and con.params["centred"] == 1.0
+    assert con.scores["dac"] == 1.0 and con.scores["c"] == 1.0
+
+
+def test_conservative_cascade_truncates_before_the_end_of_the_road() -> None:
+    road = _road(end_x=28.0, lanes=False)  # the drivable area ends 28 m ahead; the logged drive runs 40 m
+    egos, agents = sequence(straight())
+    pool = style_pools_for_sequence(egos, agents, map=road)[0]
+    assert pool is not None
+    assert pool[Style.NORMAL].scores["dac"] == 0.0
+    con = pool[Style.CONSERVATIVE]
+    assert con.rule == "truncate" and con.scores["dac"] == 1.0 and con.scores["c"] == 1.0
+    assert con.poses[-1, 0] < con.params["stop_distance_m"] + 1e-6
+
+
+def test_frames_whose_future_has_a_gap_get_no_pool() -> None:
+    egos, agents = sequence(straight(), n=14)
+    del egos[6], agents[6]  # a missing keyframe: 1 s between frames 5 and 7
+    pools = style_pools_for_sequence(egos, agents)
+    assert [p is not None for p in pools] == [False] * 13  # every 4 s future crosses the gap or runs out
+    egos2, agents2 = sequence(straight(), n=20)
+    del egos2[15], agents2[15]
+    pools2 = style_pools_for_sequence(egos2, agents2)
+    assert [p is not None for p in pools2[:7]] == [True] * 7 and pools2[7] is None
+
+
+def test_causal_mode_is_recorded_and_inputs_are_checked() -> None:
+    egos, agents = sequence(straight(), n=9)
+    pools = style_pools_for_sequence(egos, agents, scorer=ScorerMode.CAUSAL)
+    assert pools[0] is not None and pools[0].scorer == "causal"
+    with pytest.raises(ValueError):
+        style_pools_for_sequence(egos, agents[:-1])
+    with pytest.raises(ValueError):
+        build_style_pool(
+            token="x",
+            timestamp_ns=0,
+            ego=egos[0],
+            logged_future=np.zeros((7, 3)),
+            forecast=causal_forecast(agents[0]),
+            scorer=ScorerMode.CAUSAL,
+        )

@@ -81,7 +81,9 @@ def frame_to_contract(frame: Mapping[str, Any], *, cameras: Sequence[str] | None
     e_from_l = ego_from_lidar(frame)
     cams = []
     cam_dict = frame.get("cams") or {}
-    wanted = tuple(cameras) if cameras is not None else tuple(c for c in CAMERAS if c in cam_dict)
+    # With no explicit list, a camera counts when the frame gives it a data_path (a listed calibration with an
+    # empty data_path means the camera was not recorded, not that its file is missing).
+    wanted = tuple(cameras) if cameras is not None else tuple(c for c in CAMERAS if (cam_dict.get(c) or {}).get("data_path"))
     for name in wanted:
         c = cam_dict.get(name)
         if c is None:

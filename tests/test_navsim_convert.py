@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 from conftest import OPTICAL_IN_LIDAR, navsim_frame
+
 from d3moe_converters.navsim import (
     NavsimSource,
     convert_log,
@@ -17,7 +18,6 @@ from d3moe_converters.navsim import (
     frame_to_contract,
     restricted_loads,
 )
-
 from d3moe_logs.cli.main import cli
 from d3moe_logs.errors import SourceError, UnsafePickleError
 from d3moe_logs.geometry import quat_wxyz_to_matrix

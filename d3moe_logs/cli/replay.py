@@ -65,11 +65,10 @@ def replay(
       d3moe-logs replay logs/ -o replays/ --select "instruction:I'm late, hurry"
       d3moe-logs replay logs/a.mcap -o a.replay.mcap --scorer oracle --steps 2
     """
-    from d3moe_model.planner import TorchPlanner, resolve_checkpoint
-
     from d3moe_logs import __version__
     from d3moe_logs.replay import ReplayOptions, replay_log
     from d3moe_logs.selection import SelectionRule
+    from d3moe_model.planner import TorchPlanner, resolve_checkpoint
 
     rule = SelectionRule.parse(select)
     if rule.understood is not None:

@@ -1,0 +1,159 @@
+"""Replay (torch-free) with a stand-in planner: byte-identical copy, planner channels, selection, bad inputs."""
+
+from __future__ import annotations
+
+import hashlib
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from d3moe_converters.navsim import NavsimSource, convert_log
+from d3moe_logs.contract import HISTORY_FRAMES, REPLAY_METADATA_NAME, Style, Topic
+from d3moe_logs.errors import ConfigError, TruncatedLogError
+from d3moe_logs.planner_api import Planner, PlannerBatch, PlannerOutput
+from d3moe_logs.reader import LogReader
+from d3moe_logs.replay import ReplayOptions, replay_log
+from d3moe_logs.selection import SelectionRule
+from d3moe_logs.synth import SynthConfig, write_navsim_world
+
+SCALES = (1.2, 1.0, 0.8)
+
+
+class ConstantVelocityPlanner:
+    """Straight ahead at the current speed times a per-style factor; routing fixed and known."""
+
+    cameras = ("CAM_F0",)
+    image_hw = (32, 64)
+
+    def __init__(self) -> None:
+        self.seen_images: list[tuple[int, ...]] = []
+
+    def plan(self, batch: PlannerBatch, *, steps: int = 2, seed: int | None = 0, force_experts: tuple[int, int] | None = None) -> PlannerOutput:
+        self.seen_images.append(batch.images["CAM_F0"].shape)
+        b = len(batch)
+        v = batch.ego_history[:, -1, 3]  # current vx
+        t = 0.5 * np.arange(1, 9)
+        poses = np.zeros((b, 3, 8, 3))
+        for s, k in enumerate(SCALES):
+            poses[:, s, :, 0] = (k * v)[:, None] * t[None, :]
+        lat = np.tile(np.eye(5)[2], (b, 3, 1))
+        lon = np.tile(np.eye(3)[1], (b, 3, 1))
+        le = np.full((b, 3), 2 if force_experts is None else force_experts[0])
+        lo = np.full((b, 3), 1 if force_experts is None else force_experts[1])
+        return PlannerOutput(poses, lat, lon, le, lo)
+
+
+@pytest.fixture(scope="module")
+def converted_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("world")
+    rep = write_navsim_world(root, SynthConfig(logs=1, frames=24, seed=3, cameras=("CAM_F0",), image_size=(160, 96)))
+    out = root / "log.mcap"
+    r = convert_log(NavsimSource(root, "synth"), rep.log_names[0], out, maps_dir=root / "maps")
+    assert r.ok and r.style_pools > 0 and r.has_map
+    return out
+
+
+def _digest(path: Path) -> dict[str, tuple[int, str]]:
+    per: dict[str, list[bytes]] = defaultdict(list)
+    with LogReader(path, validate_crcs=True) as r:
+        for _, ch, msg in r.iter_raw():
+            per[ch.topic].append(msg.log_time.to_bytes(8, "little") + msg.publish_time.to_bytes(8, "little") + msg.data)
+    return {t: (len(v), hashlib.sha256(b"".join(v)).hexdigest()) for t, v in per.items()}
+
+
+def test_replay_keeps_every_input_message_and_adds_the_planner(converted_log: Path, tmp_path: Path) -> None:
+    planner = ConstantVelocityPlanner()
+    assert isinstance(planner, Planner)
+    out = tmp_path / "replay.mcap"
+    rep = replay_log(converted_log, out, planner, ReplayOptions(batch=5), replay_metadata={"preset": "fake"})
+    n_kf = rep.keyframes
+    assert rep.planned == n_kf - (HISTORY_FRAMES - 1)
+    assert rep.skipped["fewer than 4 keyframes of history"] == HISTORY_FRAMES - 1
+    assert planner.seen_images[0][1:] == (32, 64, 3)
+    before, after = _digest(converted_log), _digest(out)
+    for topic, digest in before.items():
+        assert after[topic] == digest, topic  # counts and bytes per channel unchanged
+    new = set(after) - set(before)
+    assert new == {Topic.PLANNER_CANDIDATES, Topic.PLANNER_SELECTED, Topic.MARKERS_PLANNER} | {Topic.planner_poses(s) for s in Style}
+    assert all(after[t][0] == rep.planned for t in new)
+    with LogReader(converted_log) as a, LogReader(out) as b:
+        assert b.metadata_records["d3moe"] == a.metadata_records["d3moe"]
+        assert b.metadata_records[REPLAY_METADATA_NAME]["preset"] == "fake"
+        assert [x.name for x in b.iter_attachments()] == [x.name for x in a.iter_attachments()]
+        kfs = [k for k in b.iter_keyframes(images=False) if k.candidates is not None]
+        assert len(kfs) == rep.planned
+        for k in kfs:
+            assert k.candidates is not None and k.selection is not None
+            assert k.candidates.scorer == "causal" and k.candidates.steps == 2
+            v = k.ego.velocity_mps[0]
+            np.testing.assert_allclose(k.candidates[Style.AGGRESSIVE].poses[-1, 0], 1.2 * v * 4.0, rtol=1e-6)
+            sc = k.candidates[Style.NORMAL].scores
+            assert sc["pdms"] is not None and sc["dac"] is not None  # the log has a map
+            pdms = [k.candidates[s].scores["pdms"] for s in Style]
+            assert k.selection.score == pytest.approx(max(pdms))  # type: ignore[type-var]
+            assert k.candidates[Style.NORMAL].label_lateral is None  # the stand-in planner gives no labels
+        # the oracle scores travel beside the causal ones where the 4 s future is logged
+        assert any("oracle_pdms" in k.candidates[Style.NORMAL].scores for k in kfs if k.candidates)  # type: ignore[union-attr]
+
+
+@pytest.mark.parametrize(
+    ("select", "expected"),
+    [("style:conservative", Style.CONSERVATIVE), ("instruction:I'm late, hurry", Style.AGGRESSIVE), ("instruction:blue cheese", Style.NORMAL)],
+)
+def test_user_centric_selection(converted_log: Path, tmp_path: Path, select: str, expected: Style) -> None:
+    out = tmp_path / "r.mcap"
+    rep = replay_log(converted_log, out, ConstantVelocityPlanner(), ReplayOptions(select=SelectionRule.parse(select)))
+    assert rep.selected == {expected.label: rep.planned}
+    with LogReader(out) as r:
+        sel = [k.selection for k in r.iter_keyframes(images=False) if k.selection is not None]
+    assert {s.style for s in sel} == {expected}
+    if "blue cheese" in select:
+        assert "not understood" in sel[0].reason
+
+
+def test_oracle_scorer_and_forced_experts(converted_log: Path, tmp_path: Path) -> None:
+    out = tmp_path / "o.mcap"
+    rep = replay_log(converted_log, out, ConstantVelocityPlanner(), ReplayOptions(scorer="oracle", force_experts=(4, 0)))
+    with LogReader(out) as r:
+        kfs = [k for k in r.iter_keyframes(images=False) if k.candidates is not None]
+    assert len(kfs) == rep.planned
+    assert all(k.candidates.forced_experts == (4, 0) for k in kfs)  # type: ignore[union-attr]
+    assert all(k.candidates[Style.NORMAL].lateral_expert == 4 for k in kfs)  # type: ignore[union-attr]
+    # the last 8 keyframes have no logged future: unscored under the oracle, and said so
+    assert rep.skipped["oracle scorer: no logged 4 s future (left unscored)"] == 8
+
+
+def _rechunk(src: Path, dst: Path, chunk_size: int) -> None:
+    """The same log in small chunks (real logs with images span many), so a cut leaves whole chunks."""
+    from d3moe_logs.writer import LogWriter
+
+    with LogReader(src) as r, LogWriter(dst, metadata=None, chunk_size=chunk_size) as w:
+        for rec in r.iter_metadata_records():
+            w.add_metadata(rec.name, dict(rec.metadata))
+        for schema, ch, msg in r.iter_raw():
+            sid = w.schema_id(schema.name, schema.encoding, schema.data) if schema else 0
+            w.write(w.channel_id(ch.topic, sid, ch.message_encoding), msg.data, log_time_ns=msg.log_time)
+
+
+def test_truncated_input_fails_clearly_or_recovers(converted_log: Path, tmp_path: Path) -> None:
+    chunked = tmp_path / "chunked.mcap"
+    _rechunk(converted_log, chunked, 16 * 1024)
+    data = chunked.read_bytes()
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(data[: int(len(data) * 0.7)])
+    out = tmp_path / "bad.replay.mcap"
+    with pytest.raises(TruncatedLogError, match="--recover"):
+        replay_log(bad, out, ConstantVelocityPlanner(), ReplayOptions())
+    assert not out.exists()
+    rep = replay_log(bad, out, ConstantVelocityPlanner(), ReplayOptions(recover=True))
+    assert rep.recovered_until_ns is not None and 0 < rep.planned < 21
+    with LogReader(out) as r:
+        assert r.metadata_records[REPLAY_METADATA_NAME]["recovered_until_ns"] == str(rep.recovered_until_ns)
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []  # no salvage file left
+
+
+def test_replay_refuses_to_overwrite_its_input(converted_log: Path) -> None:
+    with pytest.raises(ConfigError, match="overwrite"):
+        replay_log(converted_log, converted_log, ConstantVelocityPlanner(), ReplayOptions())

@@ -52,7 +52,7 @@ class LogWriter:
         self._stream: IO[bytes] | None = None
         self._writer: Writer | None = None
         self._schemas: dict[tuple[str, str, bytes], int] = {}
-        self._channels: dict[tuple[str, int, str], int] = {}
+        self._channels: dict[tuple[str, int, str, tuple[tuple[str, str], ...]], int] = {}
         self._proto_schema_data: dict[str, bytes] = {}
         self.messages_written = 0
         self.bytes_in_messages = 0
@@ -87,6 +87,10 @@ class LogWriter:
         if self._tmp_path is not None:
             self._stream.flush()
             os.fsync(self._stream.fileno())
+            # mkstemp makes the file 0600; give it the mode an ordinary open() would (0666 less the umask).
+            umask = os.umask(0)
+            os.umask(umask)
+            os.fchmod(self._stream.fileno(), 0o666 & ~umask)
             self._stream.close()
             os.replace(self._tmp_path, Path(self._target))  # type: ignore[arg-type]
             self._tmp_path = None
@@ -120,7 +124,7 @@ class LogWriter:
         return sid
 
     def channel_id(self, topic: str, schema_id: int, message_encoding: str, metadata: dict[str, str] | None = None) -> int:
-        key = (topic, schema_id, message_encoding)
+        key = (topic, schema_id, message_encoding, tuple(sorted((metadata or {}).items())))
         cid = self._channels.get(key)
         if cid is None:
             cid = self._w.register_channel(

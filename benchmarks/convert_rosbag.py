@@ -1,0 +1,91 @@
+"""Throughput of ``d3moe-logs convert rosbag`` beside ``rosbags-convert`` (ROS1 -> ROS2 mcap), same bag, same run.
+
+The bag is the synthetic world written as ROS1 (``d3moe-logs synth rosbag``), image-heavy: by default 8
+cameras at 1920x1080 JPEG over 300 keyframes (2 Hz), with 10 Hz odometry and tf and 2 Hz detections. Both
+tools run as separate processes (start-up included), alternately, ``--repeat`` times; the best time of
+each is reported as MB/s of source bag. ``rosbags-convert`` re-frames every message (ROS1 -> CDR) into a
+ROS2 mcap bag; ``d3moe-logs`` copies every message unchanged *and* writes the /d3moe keyframes (ego state,
+agents, images, calibration, tf, markers, style pool).
+
+    python benchmarks/convert_rosbag.py                      # 8 cameras, 300 frames (~200 MB bag)
+    python benchmarks/convert_rosbag.py --cameras CAM_F0     # 1 camera (~35 MB bag)
+    python benchmarks/convert_rosbag.py --frames 60 --repeat 1 --image-size 640x360   # quick
+
+The bag is cached under ``--cache`` (default ``$TMPDIR/d3moe_bench_rosbag``), keyed by its options.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+
+def make_bag(cache: Path, *, frames: int, cameras: str, size: str) -> Path:
+    bag = cache / f"synth_{frames}f_{cameras.replace(',', '-')}_{size}.bag"
+    if bag.exists():
+        return bag
+    cache.mkdir(parents=True, exist_ok=True)
+    print(f"writing {bag} (once) ...", flush=True)
+    subprocess.run(
+        [sys.executable, "-m", "d3moe_logs.cli.main", "synth", "rosbag", "-o", str(bag), "--frames", str(frames),
+         "--cameras", cameras, "--image-size", size],
+        check=True,
+    )
+    return bag
+
+
+def timed(cmd: list[str]) -> float:
+    t0 = time.perf_counter()
+    res = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    dt = time.perf_counter() - t0
+    if res.returncode != 0:
+        raise SystemExit(f"{' '.join(cmd)} failed:\n{res.stderr}")
+    return dt
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--frames", type=int, default=300)
+    ap.add_argument("--cameras", default="all")
+    ap.add_argument("--image-size", default="1920x1080")
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "d3moe_bench_rosbag")
+    args = ap.parse_args()
+    if shutil.which("rosbags-convert") is None:
+        raise SystemExit("rosbags-convert not found (pip install rosbags)")
+    bag = make_bag(args.cache, frames=args.frames, cameras=args.cameras, size=args.image_size)
+    mb = bag.stat().st_size / 1e6
+    work = Path(tempfile.mkdtemp(prefix="bench_rosbag_"))
+    ours = [sys.executable, "-m", "d3moe_logs.cli.main", "convert", "rosbag", str(bag)]
+    runs: dict[str, list[str]] = {
+        "rosbags-convert (ROS1 -> ROS2 mcap)": ["rosbags-convert", "--src", str(bag), "--dst-storage", "mcap", "--dst"],
+        "d3moe-logs convert rosbag": [*ours, "-o"],
+        "d3moe-logs convert rosbag --compression lz4": [*ours, "--compression", "lz4", "-o"],
+        "d3moe-logs convert rosbag --no-style-pool": [*ours, "--no-style-pool", "-o"],
+    }
+    best: dict[str, float] = {k: float("inf") for k in runs}
+    try:
+        for i in range(args.repeat):
+            for name, cmd in runs.items():
+                out = work / f"out{i}_{abs(hash(name))}" if name.startswith("rosbags") else work / f"out{i}_{abs(hash(name))}.mcap"
+                best[name] = min(best[name], timed([*cmd, str(out)]))
+                if out.is_dir():
+                    shutil.rmtree(out)
+                else:
+                    out.unlink(missing_ok=True)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    base = best[next(iter(runs))]
+    print(f"bag: {bag.name}  {mb:.1f} MB, {args.frames} frames, cameras {args.cameras} at {args.image_size}")
+    print(f"best of {args.repeat} (whole process, start-up included):")
+    for name, dt in best.items():
+        print(f"  {name:<46} {dt:7.2f} s  {mb / dt:7.1f} MB/s  x{base / dt:.2f} vs rosbags-convert")
+
+
+if __name__ == "__main__":
+    main()

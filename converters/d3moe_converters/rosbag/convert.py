@@ -1,0 +1,791 @@
+"""ROS bag -> MCAP: the source, the pure mapping and an injected ``LogWriter`` put together, in two passes.
+
+Pass 1 reads what is small (odometry, tf, camera-info, detections, and only the *headers* of images) and
+derives every keyframe: its time, ego state, agents, calibration, camera mounts, which source image it
+shows, and the style pool. Pass 2 streams the whole recording once more and writes, in log-time order,
+every source message unchanged under its own topic (pass-through) with the ``/d3moe/*`` keyframes between
+them. Memory holds pass 1's small records and, in pass 2, only the messages of the few hundred
+milliseconds between a keyframe's time and the arrival of its last image.
+
+Time: keyframes, poses and calibration use the messages' header stamps when every source used has stamps
+that agree with the bag's log times within a second (the time the data describe); otherwise the bag's
+log times (recorded in the ``d3moe`` metadata as ``time_base``). A keyframe's ``log_time`` is its stamp.
+"""
+
+from __future__ import annotations
+
+import bisect
+import json
+import logging
+import multiprocessing as mp
+import os
+import time
+from collections import Counter, deque
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
+
+from d3moe_converters.rosbag import mapping as m
+from d3moe_converters.rosbag.detect import (
+    CameraChoice,
+    choose_agents,
+    choose_cameras,
+    choose_odometry,
+    choose_tf_frames,
+)
+from d3moe_converters.rosbag.poses import PoseTrack, TfTree
+from d3moe_converters.rosbag.remote_writer import RemoteLogWriter, remote_available
+from d3moe_converters.rosbag.rostypes import (
+    COMPRESSED_IMAGE,
+    TF_TYPES,
+    clean_frame,
+    is_static_tf_topic,
+)
+from d3moe_converters.rosbag.source import RosbagSource
+from d3moe_logs import foxglove as fx
+from d3moe_logs.contract import CONVERT_REPORT_METADATA_NAME, KEYFRAME_HZ, TRAJ_STEPS, Source, Topic
+from d3moe_logs.errors import ConfigError, SourceError
+from d3moe_logs.geometry import se3_inverse
+from d3moe_logs.logbuild import ContractFrame, image_size, transform_from_matrix, write_frame
+from d3moe_logs.metadata import LogMetadata
+from d3moe_logs.records import Agents, EgoState, StylePool
+from d3moe_logs.writer import LogWriter
+
+log = logging.getLogger(__name__)
+
+Progress = Callable[[str, int, int], None]  # (phase, messages done since the last call, phase total)
+
+STAMP_AGREEMENT_NS = 1_000_000_000  # header stamps this close to the log times are trusted
+WINDOW_MARGIN_NS = 2_000_000_000  # pass 1 reads this much beyond --start/--end, for interpolation
+ABSOLUTE_TIME_S = 1e9  # --start/--end values at least this large are Unix times, smaller ones offsets
+# A camera looking along the ego x axis: optical z = ego x, optical x = -ego y, optical y = -ego z.
+DEFAULT_EGO_FROM_OPTICAL = np.array(
+    [[0.0, 0.0, 1.0, 0.0], [-1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
+)
+COMPRESSIONS = ("zstd", "lz4", "none")
+
+
+@dataclass(frozen=True, kw_only=True)
+class RosbagOptions:
+    """How to convert. Every field is keyword-only.
+
+    - ``cameras``: ``(topic, name or None)`` pairs; empty = detect every image topic.
+    - ``camera_infos``: CameraInfo topics to pair with the cameras (by namespace, then in order).
+    - ``odometry`` / ``tf``: the ego source, a ``nav_msgs/Odometry`` topic or ``(world, ego)`` tf frames;
+      at most one; neither = detect.
+    - ``agents``: a detection topic; None = detect.
+    - ``keyframe_hz``: keyframes per second (0 < hz <= 50); the style pool needs 2.
+    - ``passthrough``: copy every source message; False writes only ``/d3moe/*``.
+    - ``style_pool``: synthesise the style pool (keyframe_hz 2 only).
+    - ``start_s`` / ``end_s``: the window, in seconds from the recording's start, or Unix seconds when
+      >= 1e9; None = the whole recording.
+    - ``jpeg_quality``: for raw images, encoded once (1..100).
+    - ``compression``: MCAP chunk compression, zstd | lz4 | none.
+    - ``writer_process``: write the MCAP in a forked child process (Linux), so reading and writing use
+      two cores; False (or another platform) writes in this process. The file is the same either way.
+    - ``workers``: processes for the style pool (0 = one per CPU, at most 8; 1 = in this process).
+    """
+
+    cameras: tuple[tuple[str, str | None], ...] = ()
+    camera_infos: tuple[str, ...] = ()
+    odometry: str | None = None
+    tf: tuple[str, str] | None = None
+    agents: str | None = None
+    keyframe_hz: float = KEYFRAME_HZ
+    passthrough: bool = True
+    style_pool: bool = True
+    start_s: float | None = None
+    end_s: float | None = None
+    jpeg_quality: int = 90
+    compression: str = "zstd"
+    writer_process: bool = True
+    workers: int = 0
+
+    def __post_init__(self) -> None:
+        if self.odometry is not None and self.tf is not None:
+            raise ConfigError("give either --odometry or --tf, not both")
+        if self.tf is not None:
+            world, ego = (clean_frame(f) for f in self.tf)
+            if not world or not ego or world == ego:
+                raise ConfigError(f"--tf needs two different frames WORLD:EGO, got {':'.join(self.tf)!r}")
+            object.__setattr__(self, "tf", (world, ego))
+        if not (0.0 < float(self.keyframe_hz) <= 50.0):
+            raise ConfigError(f"--keyframe-hz must be in (0, 50], got {self.keyframe_hz}")
+        if not 1 <= int(self.jpeg_quality) <= 100:
+            raise ConfigError(f"jpeg quality must be 1..100, got {self.jpeg_quality}")
+        if not 0 <= int(self.workers) <= 64:
+            raise ConfigError(f"workers must be 0..64, got {self.workers}")
+        if self.compression not in COMPRESSIONS:
+            raise ConfigError(f"compression must be one of {', '.join(COMPRESSIONS)}, got {self.compression!r}")
+        if self.start_s is not None and self.end_s is not None and self.end_s <= self.start_s:
+            raise ConfigError(f"--end ({self.end_s}) must be after --start ({self.start_s})")
+
+    @property
+    def period_ns(self) -> int:
+        return int(round(1e9 / float(self.keyframe_hz)))
+
+
+@dataclass
+class RosbagReport:
+    """What a conversion did; stored in the output as the ``d3moe.convert_report`` metadata record."""
+
+    bags: list[str]
+    output: str | None = None
+    ros_version: int = 0
+    messages_in: int = 0
+    passthrough_messages: int = 0
+    passthrough_topics: int = 0
+    keyframes: int = 0
+    images: int = 0
+    images_encoded: int = 0  # raw images JPEG-encoded
+    missing_images: int = 0
+    style_pools: int = 0
+    agent_keyframes: int = 0
+    keyframes_without_pose: int = 0
+    time_base: str = ""
+    detected_cameras: list[dict[str, str | None]] = field(default_factory=list)
+    detected_ego_source: str = ""
+    detected_agents: str = ""
+    replayable: bool = False
+    notes: list[str] = field(default_factory=list)
+    bytes_in: int = 0
+    bytes_out: int = 0
+    seconds: float = 0.0
+
+    def to_record(self) -> dict[str, str]:
+        return {k: v if isinstance(v, str) else json.dumps(v) for k, v in asdict(self).items() if v is not None}
+
+
+# -- pass 1 ----------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ImageRef:
+    """Where a keyframe's image is in the source: topic, log time, and rank among equal log times."""
+
+    topic: str
+    log_time_ns: int
+    dup: int = 0
+
+
+@dataclass
+class _Collected:
+    odom: list[tuple[int, m.OdomSample]] = field(default_factory=list)
+    tf: list[tuple[int, m.TfSample, bool]] = field(default_factory=list)  # (log time, sample, static)
+    images: dict[str, list[tuple[int, int, int, str]]] = field(default_factory=dict)  # (log, stamp, dup, frame)
+    infos: dict[str, list[tuple[int, int, m.Intrinsics]]] = field(default_factory=dict)  # (log, stamp, info)
+    detections: list[tuple[int, m.Detections]] = field(default_factory=list)
+
+
+@dataclass(eq=False)
+class KeyframePlan:
+    t_ns: int
+    ego: EgoState
+    agents: Agents | None
+    images: dict[str, ImageRef]  # camera name -> source image
+    calibrations: dict[str, m.Intrinsics | None]
+    ego_from_camera: dict[str, np.ndarray]
+    pool: StylePool | None = None
+    data: dict[str, tuple[bytes, str, int, int]] = field(default_factory=dict)  # cam -> bytes, fmt, w, h
+    waiting: int = 0
+
+
+@dataclass
+class Plan:
+    log_name: str
+    cameras: list[CameraChoice]
+    world_frame: str
+    ego_frame: str
+    keyframes: list[KeyframePlan]
+    window: tuple[int | None, int | None]
+    metadata: LogMetadata
+
+
+def _window(opts: RosbagOptions, start_ns: int) -> tuple[int | None, int | None]:
+    def conv(v: float | None) -> int | None:
+        if v is None:
+            return None
+        return int(round(v * 1e9)) if v >= ABSOLUTE_TIME_S else start_ns + int(round(v * 1e9))
+
+    return conv(opts.start_s), conv(opts.end_s)
+
+
+def _collect(
+    src: RosbagSource,
+    *,
+    odometry: str | None,
+    cameras: Sequence[CameraChoice],
+    agents_topic: str | None,
+    window: tuple[int | None, int | None],
+    progress: Progress | None,
+) -> _Collected:
+    topics = src.topics()
+    wanted: dict[str, str] = {}
+    if odometry:
+        wanted[odometry] = "odom"
+    for name, info in topics.items():
+        if info.msgtype in TF_TYPES:
+            wanted[name] = "tf_static" if is_static_tf_topic(name) else "tf"
+    for c in cameras:
+        wanted[c.topic] = "image"
+        if c.info_topic:
+            wanted[c.info_topic] = "info"
+    if agents_topic:
+        wanted[agents_topic] = "detections"
+    out = _Collected()
+    lo, hi = window
+    lo_m = None if lo is None else lo - WINDOW_MARGIN_NS
+    hi_m = None if hi is None else hi + WINDOW_MARGIN_NS
+    static_conns = [c for c in src.connections if wanted.get(c.topic) == "tf_static"]
+    other_conns = [c for c in src.connections if c.topic in wanted and wanted[c.topic] != "tf_static"]
+    total = sum(c.msgcount for c in static_conns + other_conns)
+    done = 0
+    last_dup: dict[str, tuple[int, int]] = {}
+    last_info: dict[str, tuple[str, bytes]] = {}
+
+    def handle(conn: Any, t: int, raw: bytes) -> None:
+        kind = wanted[conn.topic]
+        if kind == "image":
+            prev_t, prev_dup = last_dup.get(conn.topic, (-1, -1))
+            dup = prev_dup + 1 if prev_t == t else 0
+            last_dup[conn.topic] = (t, dup)
+            try:
+                stamp, frame = m.header_from_raw(raw, src.ros_version)
+            except SourceError:
+                return
+            out.images.setdefault(conn.topic, []).append((t, stamp, dup, frame))
+            return
+        if kind == "info":  # CameraInfo repeats itself: decode only when the body after the header changes
+            try:
+                stamp, frame, body = m.split_header(raw, src.ros_version)
+            except SourceError:
+                return
+            lst = out.infos.setdefault(conn.topic, [])
+            tail = (frame, bytes(raw[body:]))
+            if lst and last_info.get(conn.topic) == tail:
+                return
+            last_info[conn.topic] = tail
+            intr = m.camera_intrinsics(src.deserialize(raw, conn.msgtype, topic=conn.topic))
+            lst.append((t, stamp, intr))
+            return
+        msg = src.deserialize(raw, conn.msgtype, topic=conn.topic)
+        if kind == "odom":
+            out.odom.append((t, m.odometry_sample(msg)))
+        elif kind in ("tf", "tf_static"):
+            for s in m.tf_samples(msg):
+                out.tf.append((t, s, kind == "tf_static"))
+        elif kind == "detections":
+            out.detections.append((t, m.detections(msg, conn.msgtype)))
+
+    for conns, first_ns, stop_ns in ((static_conns, None, None), (other_conns, lo_m, hi_m)):
+        for conn, t, raw in src.messages(conns, start_ns=first_ns, stop_ns=stop_ns):
+            handle(conn, t, raw)
+            done += 1
+            if progress is not None and done % 256 == 0:
+                progress("read poses", 256, total)
+    if progress is not None:
+        progress("read poses", done % 256, total)
+    return out
+
+
+def _time_base(col: _Collected, odometry: bool) -> tuple[str, str]:
+    """("header" | "log", why)."""
+    checks: dict[str, list[tuple[int, int]]] = {}
+    if odometry:
+        checks["odometry"] = [(s.stamp_ns, t) for t, s in col.odom]
+    else:
+        checks["tf"] = [(s.stamp_ns, t) for t, s, static in col.tf if not static]
+    for topic, rows in col.images.items():
+        checks[topic] = [(stamp, t) for t, stamp, _, _ in rows]
+    for name, pairs in checks.items():
+        if not pairs:
+            continue
+        arr = np.array(pairs, dtype=np.int64)
+        if np.any(arr[:, 0] <= 0):
+            return "log", f"{name} has messages without header stamps"
+        off = float(np.median(arr[:, 0] - arr[:, 1]))
+        if abs(off) > STAMP_AGREEMENT_NS:
+            return "log", f"{name} header stamps are {off / 1e9:+.3f} s from the log times"
+    return "header", "header stamps agree with the log times"
+
+
+def _select(times: np.ndarray, period_ns: int) -> list[int]:
+    """Indices of ``times`` (sorted) nearest a regular grid from the first time, each used once."""
+    if len(times) == 0:
+        return []
+    out: list[int] = []
+    half = period_ns // 2
+    g = int(times[0])
+    last = -1
+    end = int(times[-1]) + half
+    while g <= end:
+        i = int(np.searchsorted(times, g))
+        cands = [j for j in (i - 1, i) if 0 <= j < len(times)]
+        j = min(cands, key=lambda k: (abs(int(times[k]) - g), k))
+        if abs(int(times[j]) - g) <= half and j > last:
+            out.append(j)
+            last = j
+        g += period_ns
+    return out
+
+
+def _nearest(times: Sequence[int], t: int, tol: int) -> int | None:
+    if not times:
+        return None
+    i = bisect.bisect_left(times, t)
+    cands = [j for j in (i - 1, i) if 0 <= j < len(times)]
+    j = min(cands, key=lambda k: abs(times[k] - t))
+    return j if abs(times[j] - t) <= tol else None
+
+
+def plan_conversion(src: RosbagSource, opts: RosbagOptions, report: RosbagReport, progress: Progress | None = None) -> Plan:
+    """Pass 1: read the small topics, detect, and derive every keyframe (no image bytes are held)."""
+    topics = src.topics()
+    types = {t: i.msgtype for t, i in topics.items()}
+    cameras, cam_notes = choose_cameras(types, requested=opts.cameras, info_topics=opts.camera_infos)
+    report.notes.extend(cam_notes)
+    odometry = None if opts.tf is not None else choose_odometry(types, opts.odometry)
+    agents_topic = choose_agents(types, opts.agents)
+    window = _window(opts, src.start_ns)
+    col = _collect(src, odometry=odometry, cameras=cameras, agents_topic=agents_topic, window=window, progress=progress)
+    base, why = _time_base(col, odometry is not None)
+    report.time_base = base
+    use_header = base == "header"
+    if not use_header:
+        report.notes.append(f"time base: log times ({why})")
+
+    tree = TfTree()
+    for t, s, static in col.tf:
+        tree.add(s.parent, s.child, s.stamp_ns if use_header else t, s.translation_m, s.rotation_wxyz, static=static)
+    report.notes.extend(f"tf: {c}" for c in tree.conflicts)
+
+    # -- the ego track
+    track: PoseTrack | None = None
+    twist: m.TwistTrack | None = None
+    world_frame, ego_frame = "world", "ego"
+    if odometry is not None:
+        samples = [s if use_header else _restamp(s, t) for t, s in col.odom]
+        if len(samples) < 2:
+            raise SourceError(f"{src.where}: odometry topic {odometry} has {len(samples)} message(s) in range; need 2")
+        track, twist = m.pose_track(samples), m.twist_track(samples)
+        world_frame = _most_common([s.world_frame for s in samples]) or "world"
+        ego_frame = _most_common([s.ego_frame for s in samples]) or "ego"
+        report.detected_ego_source = f"odometry {odometry} ({world_frame} -> {ego_frame}, {len(samples)} messages)"
+        if twist.is_zero:
+            report.notes.append(f"odometry {odometry} has an empty twist; velocity from finite differences")
+    elif not tree.empty or opts.tf is not None:
+        world_frame, ego_frame = choose_tf_frames(tree, opts.tf)
+        track = tree.chain_track(world_frame, ego_frame)
+        if len(track) < 2:
+            raise SourceError(f"{src.where}: tf {world_frame} -> {ego_frame} has {len(track)} sample(s) in range; need 2")
+        report.detected_ego_source = f"tf {world_frame} -> {ego_frame} ({len(track)} samples, dynamic and static chained)"
+    else:
+        report.detected_ego_source = "none: no nav_msgs/Odometry topic and no tf; no keyframes are written"
+
+    report.detected_cameras = [c.describe() for c in cameras]
+    report.detected_agents = (
+        f"{agents_topic} ({types[agents_topic]})" if agents_topic else
+        "none: no vision_msgs/Detection3DArray or derived_object_msgs/ObjectArray topic"
+    )
+    if not cameras:
+        report.notes.append("no camera topic: the log converts but cannot be replayed")
+
+    # -- keyframe times
+    period = opts.period_ns
+    lo, hi = window
+    cam_times: dict[str, list[int]] = {}
+    cam_rows: dict[str, list[tuple[int, int, int, str]]] = {}
+    for c in cameras:
+        rows = sorted(col.images.get(c.topic, []), key=lambda r: (r[1] if use_header else r[0], r[0], r[2]))
+        cam_rows[c.name] = rows
+        cam_times[c.name] = [r[1] if use_header else r[0] for r in rows]
+    keyframes: list[KeyframePlan] = []
+    if track is not None:
+        if cameras:
+            ref = cameras[0].name
+            ref_times = np.array(cam_times[ref], dtype=np.int64)
+            if lo is not None or hi is not None:
+                mask = np.ones(len(ref_times), bool)
+                if lo is not None:
+                    mask &= ref_times >= lo
+                if hi is not None:
+                    mask &= ref_times < hi
+                idx_in = np.nonzero(mask)[0]
+                picks = [int(idx_in[i]) for i in _select(ref_times[mask], period)]
+            else:
+                picks = _select(ref_times, period)
+            kts = [int(ref_times[i]) for i in picks]
+        else:
+            start = track.start_ns if lo is None else max(track.start_ns, lo)
+            stop = track.end_ns if hi is None else min(track.end_ns, hi - 1)
+            kts = list(range(start, stop + 1, period)) if stop >= start else []
+        covered = [t for t in kts if track.covers(t)]
+        report.keyframes_without_pose = len(kts) - len(covered)
+        if report.keyframes_without_pose:
+            report.notes.append(f"{report.keyframes_without_pose} keyframe(s) outside the ego track's time span dropped")
+        det_times = [(d.stamp_ns if use_header else t) for t, d in col.detections]
+        det_order = sorted(range(len(det_times)), key=lambda i: det_times[i])
+        det_sorted_t = [det_times[i] for i in det_order]
+        info_rows = {
+            c.name: sorted(
+                ((stamp if use_header else log_t), intr) for log_t, stamp, intr in col.infos.get(c.info_topic or "", [])
+            )
+            for c in cameras
+        }
+        unconnected_agents: set[str] = set()
+        unmounted: set[str] = set()
+        for kt in covered:
+            ego = m.ego_state_at(track, kt, log_name=src.log_name, twist=twist)
+            images: dict[str, ImageRef] = {}
+            frames: dict[str, str] = {}
+            for c in cameras:
+                j = _nearest(cam_times[c.name], kt, period // 2)
+                if j is None:
+                    continue
+                log_t, _, dup, frame = cam_rows[c.name][j]
+                images[c.name] = ImageRef(c.topic, log_t, dup)
+                frames[c.name] = frame
+            calibs = {c.name: _calibration_at(info_rows[c.name], kt) for c in cameras}
+            mounts: dict[str, np.ndarray] = {}
+            for c in cameras:
+                cal = calibs[c.name]
+                frame = frames.get(c.name) or (cal.frame_id if cal is not None else "")
+                mount = tree.lookup(ego_frame, frame, kt) if frame else None
+                if mount is None:
+                    unmounted.add(c.name)
+                    mount = DEFAULT_EGO_FROM_OPTICAL
+                mounts[c.name] = mount
+            agents: Agents | None = None
+            if agents_topic is not None:
+                j = _nearest(det_sorted_t, kt, period // 2)
+                agents = Agents.empty(kt)
+                if j is not None:
+                    det = col.detections[det_order[j]][1]
+                    ego_from = _ego_from_frame(det.frame_id, kt, tree, track, world_frame, ego_frame)
+                    if ego_from is None:
+                        unconnected_agents.add(det.frame_id)
+                    else:
+                        agents = m.agents_in_ego(det, ego_from, kt)
+                        report.agent_keyframes += 1
+            keyframes.append(KeyframePlan(kt, ego, agents, images, calibs, mounts))
+        for name in sorted(unmounted):
+            report.notes.append(f"camera {name}: no tf from {ego_frame} to its frame; assumed at the ego origin looking forward")
+        for f in sorted(unconnected_agents):
+            report.notes.append(f"detections in frame {f!r} not connected to {ego_frame}; those keyframes have no agents")
+
+    # -- style pool
+    if keyframes and opts.style_pool:
+        if abs(float(opts.keyframe_hz) - KEYFRAME_HZ) > 1e-9:
+            report.notes.append(f"style pool skipped: it needs {KEYFRAME_HZ:g} Hz keyframes")
+        else:
+            pools = _style_pools(keyframes, report, workers=opts.workers, progress=progress)
+            for kf, pool in zip(keyframes, pools):
+                kf.pool = pool
+            report.style_pools = sum(p is not None for p in pools)
+
+    report.replayable = bool(cameras) and len(keyframes) >= 4
+    if cameras and not report.replayable:
+        report.notes.append(f"only {len(keyframes)} keyframe(s): too few to replay (needs 4)")
+    meta = LogMetadata(
+        source=Source.ROSBAG,
+        log_name=src.log_name,
+        cameras=tuple(c.name for c in cameras),
+        world_frame=world_frame,
+        ego_frame=ego_frame,
+        keyframe_hz=float(opts.keyframe_hz),
+        extra={
+            "bags": json.dumps([str(p) for p in src.paths]),
+            "ros_version": str(src.ros_version),
+            "detected_cameras": json.dumps(report.detected_cameras),
+            "detected_ego_source": report.detected_ego_source,
+            "detected_agents": report.detected_agents,
+            "reference_camera": cameras[0].name if cameras else "",
+            "time_base": base,
+            "passthrough": json.dumps(bool(opts.passthrough)),
+            "has_agents": json.dumps(agents_topic is not None),
+            "has_map": "false",
+            "driving_command": "derived: logged path 20 m ahead, lateral > 2 m left, < -2 m right (NAVSIM rule)",
+        },
+    )
+    return Plan(src.log_name, cameras, world_frame, ego_frame, keyframes, window, meta)
+
+
+def _restamp(s: m.OdomSample, t: int) -> m.OdomSample:
+    return replace(s, stamp_ns=t)
+
+
+def _most_common(items: Sequence[str]) -> str:
+    items = [i for i in items if i]
+    return Counter(items).most_common(1)[0][0] if items else ""
+
+
+def _calibration_at(rows: Sequence[tuple[int, m.Intrinsics]], t: int) -> m.Intrinsics | None:
+    if not rows:
+        return None
+    best = rows[0][1]
+    for rt, intr in rows:
+        if rt <= t:
+            best = intr
+        else:
+            break
+    return best
+
+
+def _ego_from_frame(
+    frame: str, t: int, tree: TfTree, track: PoseTrack, world_frame: str, ego_frame: str
+) -> np.ndarray | None:
+    if frame in ("", ego_frame):
+        return np.eye(4)
+    found = tree.lookup(ego_frame, frame, t)
+    if found is not None:
+        return found
+    if frame == world_frame:
+        return se3_inverse(track.matrix_at(t))
+    return None
+
+
+STYLE_POOL_CHUNK = 16  # keyframes per task (the progress bar moves once per task)
+
+
+def _pools_chunk(egos: list[EgoState], agents: list[Agents], keep: int) -> list[StylePool | None]:
+    from d3moe_logs.styles import style_pools_for_sequence
+
+    return list(style_pools_for_sequence(egos, agents, map=None))[:keep]
+
+
+def _style_pools(
+    keyframes: Sequence[KeyframePlan], report: RosbagReport, *, workers: int = 0, progress: Progress | None = None
+) -> list[StylePool | None]:
+    """The style pool of every keyframe, computed in chunks (by worker processes when ``workers`` allows).
+
+    A keyframe's pool depends on it and the next 8 keyframes only (``style_pools_for_sequence``: the
+    logged 4 s future and the oracle's next 8 agent frames), so chunk ``[a, b)`` is computed from the slice
+    ``[a, b + 8)`` and the results equal one call over the whole sequence.
+    """
+    try:
+        import d3moe_logs.styles  # noqa: F401
+    except ModuleNotFoundError as exc:
+        if not (exc.name or "").startswith("d3moe_logs.styles"):
+            raise
+        report.notes.append("style pool skipped: d3moe_logs.styles is not available in this build")
+        return [None] * len(keyframes)
+    egos = [kf.ego for kf in keyframes]
+    agents = [kf.agents if kf.agents is not None else Agents.empty(kf.t_ns) for kf in keyframes]
+    n = len(egos)
+    bounds = [(a, min(n, a + STYLE_POOL_CHUNK)) for a in range(0, n, STYLE_POOL_CHUNK)]
+    tasks = [(egos[a : b + TRAJ_STEPS], agents[a : b + TRAJ_STEPS], b - a) for a, b in bounds]
+    procs = min(workers or min(8, os.cpu_count() or 1), len(tasks))
+    out: list[StylePool | None] = []
+    if procs <= 1:
+        for task in tasks:
+            out.extend(_pools_chunk(*task))
+            if progress is not None:
+                progress("style pool", task[2], n)
+        return out
+    ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else None
+    with ProcessPoolExecutor(max_workers=procs, mp_context=ctx) as pool:
+        for task, res in zip(tasks, pool.map(_pools_chunk, *zip(*tasks))):
+            out.extend(res)
+            if progress is not None:
+                progress("style pool", task[2], n)
+    return out
+
+
+# -- pass 2 ----------------------------------------------------------------------------------------
+def _calibration(t: int, name: str, cal: m.Intrinsics | None, width: int, height: int) -> CameraCalibration:
+    if cal is None:
+        return CameraCalibration(
+            timestamp=fx.timestamp(t), frame_id=name, width=width, height=height, distortion_model="",
+            D=[], K=[0.0] * 9, R=[0.0] * 9, P=[0.0] * 12,
+        )
+    return CameraCalibration(
+        timestamp=fx.timestamp(t),
+        frame_id=name,
+        width=cal.width or width,
+        height=cal.height or height,
+        distortion_model=cal.distortion_model,
+        D=list(cal.d),
+        K=list(cal.k),
+        R=list(cal.r),
+        P=list(cal.p),
+    )
+
+
+def _write_keyframe(w: LogWriter, plan: Plan, kf: KeyframePlan) -> int:
+    t = kf.t_ns
+    mounts = tuple(transform_from_matrix(plan.ego_frame, name, mat) for name, mat in kf.ego_from_camera.items())
+    frame = ContractFrame(t, kf.ego, kf.agents, cameras=(), extra_transforms=mounts)
+    write_frame(w, frame, style_pool=kf.pool, world_frame=plan.world_frame, ego_frame=plan.ego_frame)
+    images = 0
+    for c in plan.cameras:
+        got = kf.data.get(c.name)
+        width, height = (got[2], got[3]) if got else (0, 0)
+        w.write_proto(Topic.camera_calibration(c.name), _calibration(t, c.name, kf.calibrations.get(c.name), width, height), log_time_ns=t)
+        if got is not None:
+            w.write_proto(Topic.camera_image(c.name), fx.compressed_image(t, c.name, got[0], got[1]), log_time_ns=t)
+            images += 1
+    return images
+
+
+def _image_bytes(src: RosbagSource, conn: Any, raw: bytes, quality: int) -> tuple[bytes, str, int, int, bool]:
+    """(bytes, format, width, height, was_encoded) of one source image message."""
+    msg = src.deserialize(raw, conn.msgtype, topic=conn.topic)
+    if conn.msgtype == COMPRESSED_IMAGE:
+        data, fmt = m.compressed_image(msg)
+        w, h = image_size(data)
+        return data, fmt, w, h, False
+    img = m.raw_image_bgr(msg)
+    return m.encode_jpeg(img, quality), "jpeg", int(msg.width), int(msg.height), True
+
+
+def write_log(
+    src: RosbagSource,
+    plan: Plan,
+    output: Path,
+    opts: RosbagOptions,
+    report: RosbagReport,
+    progress: Progress | None = None,
+    *,
+    t0: float | None = None,
+) -> None:
+    """Pass 2: stream every message, write pass-through and keyframes interleaved in log-time order."""
+    t0 = time.perf_counter() if t0 is None else t0
+    lo, hi = plan.window
+    needed: dict[tuple[str, int, int], list[tuple[KeyframePlan, str]]] = {}
+    for kf in plan.keyframes:
+        for cam, ref in kf.images.items():
+            needed.setdefault((ref.topic, ref.log_time_ns, ref.dup), []).append((kf, cam))
+            kf.waiting += 1
+    cam_topics = {c.topic for c in plan.cameras}
+    w: Any
+    if opts.writer_process and remote_available():
+        w = RemoteLogWriter(output, metadata=plan.metadata, compression=opts.compression)
+    else:
+        w = LogWriter(output, metadata=plan.metadata, compression=opts.compression)
+    with w:
+        for name, data, media in src.side_files():
+            w.add_attachment(name, data, media_type=media, log_time_ns=src.start_ns)
+        metas, atts = src.mcap_records()
+        for name, rec in metas:
+            w.add_metadata(name, rec)
+        for a in atts:
+            w.add_attachment(a.name, a.data, media_type=a.media_type, log_time_ns=a.log_time, create_time_ns=a.create_time)
+        channel_of: dict[tuple[int, int], int] = {}
+        if opts.passthrough:
+            for pc, feeders in src.passthrough_channels():
+                sid = w.schema_id(pc.schema_name, pc.schema_encoding, pc.schema_data)
+                cid = w.channel_id(pc.topic, sid, pc.message_encoding, pc.metadata)
+                for c in feeders:
+                    channel_of[(id(c.owner), c.id)] = cid
+                if pc.definition_from == "typestore":
+                    report.notes.append(f"{pc.topic}: the bag has no definition of {pc.schema_name}; rosbags' typestore's used")
+                elif pc.definition_from == "none":
+                    report.notes.append(f"{pc.topic}: no definition of {pc.schema_name} anywhere; schema left empty")
+            report.passthrough_topics = len({pc.topic for pc, _ in src.passthrough_channels()})
+        held: deque[tuple[int, int, bytes]] = deque()
+        kfs = plan.keyframes
+        nxt = 0
+
+        def flush(upto: int | None) -> None:
+            while held and (upto is None or held[0][0] <= upto):
+                t, cid, raw = held.popleft()
+                w.write(cid, raw, log_time_ns=t)
+                report.passthrough_messages += 1
+
+        def release(now: int | None) -> None:
+            nonlocal nxt
+            while nxt < len(kfs) and (now is None or (kfs[nxt].waiting <= 0 and kfs[nxt].t_ns <= now)):
+                kf = kfs[nxt]
+                flush(kf.t_ns)
+                report.images += _write_keyframe(w, plan, kf)
+                report.keyframes += 1
+                kf.data.clear()
+                nxt += 1
+            flush(None if nxt >= len(kfs) else kfs[nxt].t_ns - 1)
+
+        conns: list[Any] | None = None
+        if opts.passthrough:
+            if lo is not None:  # latched static transforms from before the window are kept
+                static = [c for c in src.connections if c.msgtype in TF_TYPES and is_static_tf_topic(c.topic)]
+                for conn, t, raw in src.messages(static, stop_ns=lo):
+                    held.append((t, channel_of[(id(conn.owner), conn.id)], raw))
+                    report.messages_in += 1
+        else:
+            conns = [c for c in src.connections if c.topic in cam_topics]
+        total = (src.message_count if conns is None else sum(c.msgcount for c in conns))
+        last_dup: dict[str, tuple[int, int]] = {}
+        count = 0
+        stream = src.messages(conns, start_ns=lo, stop_ns=hi) if conns is None or conns else iter(())
+        for conn, t, raw in stream:
+            count += 1
+            report.messages_in += 1
+            report.bytes_in += len(raw)
+            if conn.topic in cam_topics:
+                prev_t, prev_dup = last_dup.get(conn.topic, (-1, -1))
+                dup = prev_dup + 1 if prev_t == t else 0
+                last_dup[conn.topic] = (t, dup)
+                key = (conn.topic, t, dup)
+                users = needed.get(key)
+                if users:
+                    got: tuple[bytes, str, int, int, bool] | None = None
+                    try:
+                        got = _image_bytes(src, conn, raw, opts.jpeg_quality)
+                        report.images_encoded += int(got[4])
+                    except SourceError as exc:
+                        report.notes.append(f"{conn.topic} at {t}: image skipped ({exc})")
+                    for kf, cam in users:
+                        kf.waiting -= 1
+                        if got is None:
+                            report.missing_images += 1
+                        else:
+                            kf.data[cam] = got[:4]
+            if opts.passthrough:
+                held.append((t, channel_of[(id(conn.owner), conn.id)], raw))
+            release(t)
+            if progress is not None and count % 256 == 0:
+                progress("write", 256, total)
+        for kf in kfs[nxt:]:
+            report.missing_images += kf.waiting
+            kf.waiting = 0
+        release(None)
+        flush(None)
+        if progress is not None:
+            progress("write", count % 256, total)
+        if opts.passthrough and lo is None and hi is None and report.messages_in != src.message_count:
+            report.notes.append(
+                f"the bag's index lists {src.message_count} messages but {report.messages_in} could be read"
+            )
+        report.seconds = round(time.perf_counter() - t0, 3)
+        w.add_metadata(CONVERT_REPORT_METADATA_NAME, report.to_record())
+
+
+def convert_rosbag(
+    bags: Sequence[str | Path],
+    output: str | Path,
+    *,
+    options: RosbagOptions | None = None,
+    progress: Progress | None = None,
+) -> RosbagReport:
+    """Convert one recording (one or more bags) into ``output``; raises ``D3moeError`` on bad input.
+
+    Nothing is written under ``output`` unless the conversion succeeds.
+    """
+    opts = options or RosbagOptions()
+    t0 = time.perf_counter()
+    out = Path(output)
+    report = RosbagReport(bags=[str(b) for b in bags])
+    with RosbagSource(bags) as src:
+        report.ros_version = src.ros_version
+        if src.read_storage_directly:
+            report.notes.append("metadata.yaml disagrees with its storage files (old rosbag2 QoS); read the storage directly")
+        if src.message_count == 0:
+            raise SourceError(f"{src.where}: the bag has no messages; nothing to convert")
+        plan = plan_conversion(src, opts, report, progress)
+        write_log(src, plan, out, opts, report, progress, t0=t0)
+    report.output = str(out)
+    report.bytes_out = out.stat().st_size
+    report.seconds = time.perf_counter() - t0
+    return report

@@ -1,0 +1,319 @@
+"""The I/O half of the ROS converter: open ROS1/ROS2 bags with rosbags, list their topics, stream messages.
+
+Inputs: ROS1 ``.bag`` files (uncompressed, bz2 or lz4 chunks; several files of one recording are merged in
+log-time order), ROS2 bag folders (``metadata.yaml`` versions 1-9, sqlite3 or mcap storage) and single
+``.db3`` / ``.mcap`` storage files. Message types come from the bag's own definitions (rosbags'
+``AnyReader`` registers them); a bag that carries none falls back to rosbags' Noetic (ROS1) or latest
+ROS2 typestore. Every rosbags or parse failure surfaces as one ``SourceError`` naming the file.
+
+rosbags yields messages in log-time order (ROS1: the per-connection indexes, sorted and merged; sqlite3:
+``ORDER BY timestamp``; mcap: chunks sorted and merged; several files: merged again), so a bag whose
+chunks are out of order still streams in order.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import defaultdict
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+from d3moe_converters.rosbag.rostypes import (
+    ROS1_MESSAGE_ENCODING,
+    ROS1_SCHEMA_ENCODING,
+    ROS2_IDL_SCHEMA_ENCODING,
+    ROS2_MESSAGE_ENCODING,
+    ROS2_MSG_SCHEMA_ENCODING,
+    ros1_schema_name,
+)
+from d3moe_logs.errors import SourceError
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class TopicInfo:
+    """One source topic: its (single) type, message count and the rosbags connections that carry it."""
+
+    topic: str
+    msgtype: str
+    count: int
+    connections: tuple[Any, ...] = field(repr=False)
+
+
+@dataclass(frozen=True)
+class PassthroughChannel:
+    """How one source (topic, type) is copied into MCAP: its schema and encodings as the source has them."""
+
+    topic: str
+    schema_name: str
+    schema_encoding: str
+    schema_data: bytes
+    message_encoding: str
+    metadata: dict[str, str]
+    definition_from: str  # "bag" (the bag's own definition), "typestore" (fallback), or "none"
+
+
+def _describe(paths: Sequence[Path]) -> str:
+    return ", ".join(str(p) for p in paths) if len(paths) <= 3 else f"{paths[0]} and {len(paths) - 1} more"
+
+
+def ros_version_of(paths: Sequence[Path]) -> int:
+    """1 for ``.bag`` files, 2 for ROS2 folders and ``.db3``/``.mcap`` files; mixing them is an error."""
+    kinds = set()
+    for p in paths:
+        if p.is_dir() or p.suffix in (".db3", ".mcap"):
+            kinds.add(2)
+        elif p.suffix == ".bag":
+            kinds.add(1)
+        else:
+            raise SourceError(f"{p}: not a ROS bag (expected a .bag file, a ROS2 bag folder, or a .db3/.mcap file)")
+    if len(kinds) > 1:
+        raise SourceError(f"{_describe(paths)}: ROS1 and ROS2 bags cannot be merged into one log")
+    return kinds.pop()
+
+
+class RosbagSource:
+    """An open recording made of one or more bags. Use as a context manager."""
+
+    def __init__(self, paths: Sequence[str | Path]) -> None:
+        if not paths:
+            raise SourceError("no bag given")
+        self.paths = [Path(p) for p in paths]
+        for p in self.paths:
+            if not p.exists():
+                raise SourceError(f"{p}: no such file or folder")
+            if p.is_dir() and not (p / "metadata.yaml").is_file():
+                raise SourceError(f"{p}: not a ROS2 bag folder (it has no metadata.yaml)")
+        self.ros_version = ros_version_of(self.paths)
+        self.where = _describe(self.paths)
+        self._reader: Any = None
+        self._default_typestore: Any = None
+
+    # -- lifecycle -------------------------------------------------------------------------------
+    def __enter__(self) -> RosbagSource:
+        from rosbags.typesys import Stores, get_typestore
+
+        self._default_typestore = get_typestore(Stores.ROS1_NOETIC if self.ros_version == 1 else Stores.LATEST)
+        for p in self.paths:
+            if p.is_file() and p.stat().st_size == 0:
+                raise SourceError(f"{p}: empty file (0 bytes), not a ROS bag")
+        self._reader = self._open(self.paths)
+        if self.ros_version == 2:
+            direct = self._storage_files_if_mismatched()
+            if direct:
+                log.info("%s: metadata.yaml does not match its storage; reading %s directly", self.where, direct)
+                self.close()
+                self._reader = self._open(direct)
+                self.read_storage_directly = True
+        return self
+
+    read_storage_directly = False  # True when metadata.yaml disagreed with its storage files (see below)
+
+    def _open(self, paths: Sequence[Path]) -> Any:
+        from rosbags.highlevel import AnyReader
+
+        try:
+            reader = AnyReader(list(paths), default_typestore=self._default_typestore)
+            reader.open()
+        except Exception as exc:  # rosbags raises assorted errors on malformed input
+            raise SourceError(f"{self.where}: cannot open as a ROS{self.ros_version} bag ({_reason(exc)})") from exc
+        return reader
+
+    def _storage_files_if_mismatched(self) -> list[Path]:
+        """Storage files to open instead of their folders, when a folder's ``metadata.yaml`` disagrees.
+
+        rosbags matches a folder's storage connections to the ``metadata.yaml`` topics by topic, type and
+        QoS; older rosbag2 (metadata version 4) wrote QoS to the yaml that differ from those in the storage
+        file (e.g. deadline 0 vs 2147483647 s), and then no message is yielded at all. Reading the
+        uncompressed storage files directly avoids it; a compressed folder is left to rosbags.
+        """
+        out: list[Path] = []
+        mismatch = False
+        for reader in getattr(self._reader, "readers", []):
+            storage: Any = getattr(reader, "storage", None)
+            subs = getattr(storage, "storages", None)
+            if storage is None or subs is None:  # a single storage file
+                out.append(Path(reader.path))
+                continue
+            if getattr(storage.metadata, "compression_mode", None):
+                return []
+            known = [(c.topic, c.msgtype, c.ext) for c in storage.connections]
+            for sub in subs:
+                out.append(Path(sub.path))
+                if any((c.topic, c.msgtype, c.ext) not in known for c in sub.connections):
+                    mismatch = True
+        return out if mismatch else []
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self._reader is not None:
+            try:
+                self._reader.close()
+            finally:
+                self._reader = None
+
+    @property
+    def _r(self) -> Any:
+        if self._reader is None:
+            raise RuntimeError("RosbagSource is not open; use it as a context manager")
+        return self._reader
+
+    # -- what is inside --------------------------------------------------------------------------
+    @property
+    def log_name(self) -> str:
+        p = self.paths[0]
+        return p.name if p.is_dir() else p.stem
+
+    @property
+    def message_count(self) -> int:
+        return int(self._r.message_count)
+
+    @property
+    def start_ns(self) -> int:
+        return int(self._r.start_time)
+
+    @property
+    def end_ns(self) -> int:
+        return int(self._r.end_time)
+
+    @property
+    def connections(self) -> list[Any]:
+        return list(self._r.connections)
+
+    def topics(self) -> dict[str, TopicInfo]:
+        """Topic -> info; a topic logged with two types keeps the one with more messages."""
+        by_topic: dict[str, dict[str, list[Any]]] = defaultdict(lambda: defaultdict(list))
+        for c in self._r.connections:
+            by_topic[c.topic][c.msgtype].append(c)
+        out = {}
+        for topic, types in sorted(by_topic.items()):
+            msgtype, conns = max(types.items(), key=lambda kv: sum(c.msgcount for c in kv[1]))
+            out[topic] = TopicInfo(topic, msgtype, sum(c.msgcount for c in conns), tuple(conns))
+        return out
+
+    def passthrough_channels(self) -> list[tuple[PassthroughChannel, list[Any]]]:
+        """One pass-through channel per (topic, type, definition), with the connections that feed it.
+
+        ROS1 connections that differ only in publisher (callerid) share a channel; their callerids are
+        listed in the channel metadata.
+        """
+        groups: dict[tuple[str, str, str], list[Any]] = defaultdict(list)
+        for c in self._r.connections:
+            groups[(c.topic, c.msgtype, c.msgdef.data)].append(c)
+        out = []
+        for (topic, msgtype, _), conns in sorted(groups.items(), key=lambda kv: kv[0][:2]):
+            out.append((self._channel(topic, msgtype, conns), conns))
+        return out
+
+    def _channel(self, topic: str, msgtype: str, conns: list[Any]) -> PassthroughChannel:
+        from rosbags.interfaces import MessageDefinitionFormat
+
+        c0 = conns[0]
+        text = c0.msgdef.data
+        fmt = c0.msgdef.format
+        origin = "bag"
+        if fmt == MessageDefinitionFormat.NONE or not text:
+            text, origin = self._fallback_definition(msgtype)
+            fmt = MessageDefinitionFormat.MSG
+        meta: dict[str, str] = {}
+        if self.ros_version == 1:
+            if c0.digest:
+                meta["md5sum"] = str(c0.digest)
+            callers = sorted({str(c.ext.callerid) for c in conns if getattr(c.ext, "callerid", None)})
+            if callers:
+                meta["callerid"] = ",".join(callers)
+            latching = {int(c.ext.latching) for c in conns if getattr(c.ext, "latching", None) is not None}
+            if latching:
+                meta["latching"] = str(max(latching))
+            return PassthroughChannel(
+                topic, ros1_schema_name(msgtype), ROS1_SCHEMA_ENCODING, text.encode(), ROS1_MESSAGE_ENCODING, meta, origin
+            )
+        qos = getattr(c0.ext, "offered_qos_profiles", None)
+        if qos:
+            try:
+                from rosbags.rosbag2.metadata import dump_qos_v8
+
+                meta["offered_qos_profiles"] = dump_qos_v8(list(qos))
+            except Exception:  # a QoS we cannot re-dump is not worth failing the conversion
+                log.debug("could not dump QoS of %s", topic, exc_info=True)
+        if c0.digest:
+            meta["type_description_hash"] = str(c0.digest)
+        enc = ROS2_IDL_SCHEMA_ENCODING if fmt == MessageDefinitionFormat.IDL else ROS2_MSG_SCHEMA_ENCODING
+        return PassthroughChannel(topic, msgtype, enc, text.encode(), ROS2_MESSAGE_ENCODING, meta, origin)
+
+    def _fallback_definition(self, msgtype: str) -> tuple[str, str]:
+        for store in (self._r.typestore, self._default_typestore):
+            if store is not None and msgtype in store.fielddefs:
+                try:
+                    text, _ = store.generate_msgdef(msgtype, ros_version=self.ros_version)
+                    return text, "typestore"
+                except Exception:
+                    log.debug("cannot generate a definition of %s", msgtype, exc_info=True)
+        return "", "none"
+
+    # -- messages --------------------------------------------------------------------------------
+    def messages(
+        self, connections: Iterable[Any] | None = None, *, start_ns: int | None = None, stop_ns: int | None = None
+    ) -> Iterator[tuple[Any, int, bytes]]:
+        """(connection, log_time ns, raw bytes) in log-time order; ``stop_ns`` is exclusive."""
+        conns = list(connections) if connections is not None else []
+        if connections is not None and not conns:
+            return
+        try:
+            for conn, t, raw in self._r.messages(connections=conns, start=start_ns, stop=stop_ns):
+                yield conn, int(t), raw
+        except SourceError:
+            raise
+        except Exception as exc:
+            raise SourceError(f"{self.where}: cannot read messages ({_reason(exc)})") from exc
+
+    def deserialize(self, raw: bytes, msgtype: str, *, topic: str = "") -> Any:
+        try:
+            return self._r.deserialize(raw, msgtype)
+        except Exception as exc:
+            raise SourceError(f"{self.where}: cannot decode a {msgtype} message on {topic or '?'} ({_reason(exc)})") from exc
+
+    # -- things beside the messages ---------------------------------------------------------------
+    def side_files(self) -> list[tuple[str, bytes, str]]:
+        """(name, bytes, media type) of small files that describe the recording: ROS2 ``metadata.yaml``."""
+        out = []
+        for p in self.paths:
+            meta = p / "metadata.yaml" if p.is_dir() else None
+            if meta is not None and meta.is_file():
+                out.append((f"{p.name}/metadata.yaml", meta.read_bytes(), "application/yaml"))
+        return out
+
+    def mcap_records(self) -> tuple[list[tuple[str, dict[str, str]]], list[Any]]:
+        """Metadata records and attachments of ROS2 mcap storage files, to copy as they are."""
+        files: list[Path] = []
+        for p in self.paths:
+            if p.is_file() and p.suffix == ".mcap":
+                files.append(p)
+            elif p.is_dir():
+                files.extend(sorted(p.glob("*.mcap")))
+        metas: list[tuple[str, dict[str, str]]] = []
+        atts: list[Any] = []
+        from mcap.reader import make_reader
+
+        for f in files:
+            try:
+                with open(f, "rb") as fh:
+                    reader = make_reader(fh)
+                    metas.extend((m.name, dict(m.metadata)) for m in reader.iter_metadata())
+                    atts.extend(reader.iter_attachments())
+            except Exception:  # the messages were readable; extra records are a bonus
+                log.info("could not read metadata/attachments of %s", f, exc_info=True)
+        return metas, atts
+
+
+def _reason(exc: BaseException) -> str:
+    text = str(exc).strip() or type(exc).__name__
+    return text.splitlines()[0][:300]

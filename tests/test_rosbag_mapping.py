@@ -1,0 +1,169 @@
+"""The pure half of the ROS converter, without any bag: detection rules, poses, tf, header parsing, commands."""
+
+from __future__ import annotations
+
+import math
+from types import SimpleNamespace as NS
+
+import numpy as np
+import pytest
+
+pytest.importorskip("rosbags")
+
+from d3moe_converters.rosbag import mapping as m  # noqa: E402
+from d3moe_converters.rosbag.detect import (  # noqa: E402
+    camera_name,
+    choose_agents,
+    choose_cameras,
+    choose_odometry,
+    choose_tf_frames,
+    namespace,
+)
+from d3moe_converters.rosbag.poses import PoseTrack, TfTree  # noqa: E402
+from d3moe_converters.rosbag.rostypes import ros1_schema_name  # noqa: E402
+from d3moe_logs.errors import ConfigError, SourceError  # noqa: E402
+from d3moe_logs.geometry import quat_wxyz_yaw, yaw_to_quat_wxyz  # noqa: E402
+
+CI = "sensor_msgs/msg/CameraInfo"
+CIMG = "sensor_msgs/msg/CompressedImage"
+IMG = "sensor_msgs/msg/Image"
+ODOM = "nav_msgs/msg/Odometry"
+
+
+def test_namespaces_and_names() -> None:
+    assert namespace("/cam/front/image_raw/compressed") == "/cam/front"
+    assert namespace("/cam/front/camera_info") == "/cam/front"
+    assert camera_name("/sensors/CAM_L0/image/compressed") == "CAM_L0"
+    assert camera_name("/cam/front/image_raw") == "cam_front"
+    assert ros1_schema_name("nav_msgs/msg/Odometry") == "nav_msgs/Odometry"
+
+
+def test_cameras_pair_with_camera_info_and_prefer_compressed() -> None:
+    types = {
+        "/cam/front/image_raw": IMG,
+        "/cam/front/image_raw/compressed": CIMG,
+        "/cam/front/camera_info": CI,
+        "/cam/back/image_raw": IMG,
+        "/cam/back/camera_info": CI,
+        "/cam/side/image_raw": IMG,
+    }
+    cams, notes = choose_cameras(types)
+    assert [(c.name, c.topic, c.info_topic) for c in cams] == [
+        ("cam_front", "/cam/front/image_raw/compressed", "/cam/front/camera_info"),  # "front": the reference
+        ("cam_back", "/cam/back/image_raw", "/cam/back/camera_info"),
+        ("cam_side", "/cam/side/image_raw", None),
+    ]
+    assert any("/cam/front/image_raw" in n for n in notes) and any("cam_side" in n for n in notes)
+    cams, _ = choose_cameras(types, requested=[("/cam/side/image_raw", "CAM_F0")], info_topics=["/cam/back/camera_info"])
+    assert [(c.name, c.info_topic) for c in cams] == [("CAM_F0", "/cam/back/camera_info")]
+    with pytest.raises(ConfigError, match="no such topic"):
+        choose_cameras(types, requested=[("/nope", None)])
+    with pytest.raises(ConfigError, match="not an image topic"):
+        choose_cameras(types, requested=[("/cam/back/camera_info", None)])
+
+
+def test_ambiguous_sources_are_errors_listing_candidates() -> None:
+    types = {"/odom": ODOM, "/gps/odom": ODOM, "/det": "vision_msgs/msg/Detection3DArray", "/obj": "derived_object_msgs/msg/ObjectArray"}
+    with pytest.raises(SourceError, match=r"/gps/odom, /odom.*--odometry"):
+        choose_odometry(types, None)
+    assert choose_odometry(types, "/odom") == "/odom"
+    with pytest.raises(SourceError, match=r"/det, /obj.*--agents"):
+        choose_agents(types, None)
+    tree = TfTree()
+    tree.add("map", "a", 0, (0, 0, 0), (1, 0, 0, 0), static=False)
+    tree.add("odom", "b", 0, (0, 0, 0), (1, 0, 0, 0), static=False)
+    with pytest.raises(SourceError, match=r"several roots \(map, odom\)"):
+        choose_tf_frames(tree, None)
+
+
+def test_tf_ego_found_by_name_through_a_chain() -> None:
+    tree = TfTree()
+    for i, t in enumerate((0, 100_000_000, 200_000_000)):
+        tree.add("map", "odom", t, (10.0, 0, 0), (1, 0, 0, 0), static=False)
+        tree.add("odom", "base_link", t, (float(i), 0, 0), yaw_to_quat_wxyz(0.1 * i), static=False)
+    tree.add("base_link", "camera", 0, (1.5, 0, 1.2), (1, 0, 0, 0), static=True)
+    assert choose_tf_frames(tree, None) == ("map", "base_link")
+    track = tree.chain_track("map", "base_link")
+    p, q = track.at(150_000_000)
+    assert p[0] == pytest.approx(11.5) and quat_wxyz_yaw(q) == pytest.approx(0.15)
+    mount = tree.lookup("base_link", "camera", 50_000_000)
+    assert mount is not None and mount[0, 3] == pytest.approx(1.5)
+    assert tree.lookup("base_link", "nowhere", 0) is None
+
+
+def test_pose_track_interpolates_translation_linearly_and_rotation_by_slerp() -> None:
+    q0, q1 = yaw_to_quat_wxyz(0.2), -yaw_to_quat_wxyz(1.0)  # the second in the other hemisphere
+    tr = PoseTrack.from_samples([0, 1_000_000_000], np.array([[0.0, 0, 0], [2.0, 4.0, 0]]), np.array([q0, q1]))
+    p, q = tr.at(250_000_000)
+    np.testing.assert_allclose(p, [0.5, 1.0, 0.0])
+    assert quat_wxyz_yaw(q) == pytest.approx(0.2 + 0.25 * 0.8)
+    assert tr.covers(0) and not tr.covers(-1)
+
+
+def test_header_parsing_matches_rosbags_for_ros1_and_cdr() -> None:
+    from rosbags.typesys import Stores, get_typestore
+
+    for store, ser in ((get_typestore(Stores.ROS1_NOETIC), "serialize_ros1"), (get_typestore(Stores.LATEST), "serialize_cdr")):
+        t = store.types
+        stamp = t["builtin_interfaces/msg/Time"](sec=1_700_000_000, nanosec=123_456_789)
+        hdr = t["std_msgs/msg/Header"](seq=7, stamp=stamp, frame_id="/cam0") if ser == "serialize_ros1" else t["std_msgs/msg/Header"](stamp=stamp, frame_id="cam0")
+        msg = t[CIMG](header=hdr, format="jpeg", data=np.frombuffer(b"\xff\xd8abc", np.uint8))
+        raw = bytes(getattr(store, ser)(msg, CIMG))
+        assert m.header_from_raw(raw, 1 if ser == "serialize_ros1" else 2) == (1_700_000_000_123_456_789, "cam0")
+
+
+def _straight_then_turn(turn: float) -> PoseTrack:
+    """A path 10 m straight along x, then a quarter circle of radius 15 m to the left (turn > 0) or right."""
+    pts, yaws = [], []
+    for s in np.arange(0.0, 60.0, 0.5):
+        if s <= 10:
+            pts.append((s, 0.0, 0.0))
+            yaws.append(0.0)
+        else:
+            a = min((s - 10) / 15.0, math.pi / 2)
+            pts.append((10 + 15 * math.sin(a), math.copysign(15 * (1 - math.cos(a)), turn), 0.0))
+            yaws.append(math.copysign(a, turn))
+    times = (np.arange(len(pts)) * 50_000_000).astype(np.int64)
+    return PoseTrack.from_samples(times, np.array(pts), np.array([yaw_to_quat_wxyz(y) for y in yaws]))
+
+
+def test_driving_command_follows_navsims_rule() -> None:
+    assert m.driving_command(_straight_then_turn(+1), 0) == (1, 0, 0, 0)
+    assert m.driving_command(_straight_then_turn(-1), 0) == (0, 0, 1, 0)
+    straight = PoseTrack.from_samples([0, 10**9], np.array([[0.0, 0, 0], [30.0, 1.0, 0]]), np.array([[1.0, 0, 0, 0]] * 2))
+    assert m.driving_command(straight, 0) == (0, 1, 0, 0)
+    assert m.driving_command(straight, 10**9) == (0, 0, 0, 1)  # no future: unknown
+
+
+def test_ego_state_from_twist_is_body_frame() -> None:
+    """Circular motion at 10 m/s, yaw rate 0.5 rad/s: a_y = v * omega, in the ego frame."""
+    ts = np.arange(0, 21) * 100_000_000
+    yaw = 0.5 * ts / 1e9
+    r = 20.0
+    pts = np.stack([r * np.sin(yaw), r * (1 - np.cos(yaw)), np.zeros_like(yaw)], axis=1)
+    samples = [
+        m.OdomSample(int(t), "odom", "base_link", tuple(p), tuple(yaw_to_quat_wxyz(y)), (10.0, 0.0, 0.0), (0.0, 0.0, 0.5))
+        for t, p, y in zip(ts, pts, yaw)
+    ]
+    track, twist = m.pose_track(samples), m.twist_track(samples)
+    ego = m.ego_state_at(track, 1_000_000_000, log_name="x", twist=twist)
+    assert ego.velocity_mps == pytest.approx((10.0, 0.0))
+    assert ego.acceleration_mps2 == pytest.approx((0.0, 5.0))
+    fd = m.ego_state_at(track, 1_000_000_000, log_name="x")  # finite differences of the poses
+    assert fd.velocity_mps[0] == pytest.approx(10.0, rel=1e-2) and fd.acceleration_mps2[1] == pytest.approx(5.0, rel=2e-2)
+
+
+def test_detections_into_ego_frame() -> None:
+    def det(cls: str, x: float, yaw: float) -> NS:
+        c = NS(position=NS(x=x, y=0.0, z=0.5), orientation=NS(w=math.cos(yaw / 2), x=0.0, y=0.0, z=math.sin(yaw / 2)))
+        return NS(results=[NS(hypothesis=NS(class_id=cls, score=0.9))], bbox=NS(center=c, size=NS(x=4.0, y=2.0, z=1.5)), id="t1")
+
+    msg = NS(header=NS(stamp=NS(sec=1, nanosec=0), frame_id="lidar"), detections=[det("car", 10.0, 0.3), det("person", 2.0, 0.0)])
+    d = m.detections(msg, "vision_msgs/msg/Detection3DArray")
+    assert d.names == ("vehicle", "pedestrian") and d.frame_id == "lidar"
+    ego_from_lidar = np.eye(4)
+    ego_from_lidar[:3, :3] = [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]  # lidar yawed +90 deg
+    ego_from_lidar[0, 3] = 1.0
+    agents = m.agents_in_ego(d, ego_from_lidar, 5)
+    np.testing.assert_allclose(agents.boxes[0, :3], [1.0, 10.0, 0.5], atol=1e-12)
+    assert agents.boxes[0, 6] == pytest.approx(0.3 + math.pi / 2)

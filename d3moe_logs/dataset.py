@@ -154,11 +154,33 @@ class McapKeyframeSource:
     Features come from the keyframe and its history only; targets from the style pool.
     """
 
-    def __init__(self, index: KeyframeIndex, *, cameras: Sequence[str], image_hw: tuple[int, int]) -> None:
+    # Decoded images are cached in memory when they fit this budget: random access into MCAP decompresses a
+    # whole chunk per sample, a sequential pass per log decodes each chunk once.
+    CACHE_BUDGET_BYTES = 3 * 1024**3
+
+    def __init__(
+        self, index: KeyframeIndex, *, cameras: Sequence[str], image_hw: tuple[int, int], cache: bool | None = None
+    ) -> None:
         self.index = index
         self.cameras = tuple(cameras)
         self.image_hw = image_hw
         self._readers: dict[int, LogReader] = {}
+        self._cache: dict[tuple[int, int], dict[str, np.ndarray]] | None = None
+        need = len(index) * len(self.cameras) * image_hw[0] * image_hw[1] * 3
+        if cache if cache is not None else need <= self.CACHE_BUDGET_BYTES:
+            self._cache = self._preload()
+
+    def _preload(self) -> dict[tuple[int, int], dict[str, np.ndarray]]:
+        wanted: dict[int, set[int]] = {}
+        for li, ki in self.index.entries:
+            wanted.setdefault(li, set()).add(ki)
+        out: dict[tuple[int, int], dict[str, np.ndarray]] = {}
+        for li, kis in wanted.items():
+            with LogReader(self.index.logs[li].path) as r:
+                for kf in r.iter_keyframes(cameras=self.cameras):
+                    if kf.index in kis:
+                        out[(li, kf.index)] = {c: decode_image(kf.images[c], self.image_hw) for c in self.cameras}
+        return out
 
     def __len__(self) -> int:
         return len(self.index)
@@ -176,6 +198,8 @@ class McapKeyframeSource:
         return r
 
     def images(self, li: int, ki: int) -> dict[str, np.ndarray]:
+        if self._cache is not None:
+            return self._cache[(li, ki)]
         lk = self.index.logs[li]
         t = lk.times_ns[ki]
         r = self._reader(li)

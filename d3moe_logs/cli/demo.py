@@ -33,7 +33,8 @@ def demo(out_dir: str, logs: int, frames: int, seed: int, checkpoint: str, no_vi
     from d3moe_logs.evaluate import evaluate, format_report, load_replay
     from d3moe_logs.replay import ReplayOptions, replay_log
     from d3moe_logs.synth import SynthConfig, write_navsim_world
-    from d3moe_model.planner import TorchPlanner, resolve_checkpoint
+    from d3moe_model.builtin import resolve_checkpoint
+    from d3moe_model.planner import TorchPlanner
 
     t_start = time.perf_counter()
     out = Path(out_dir)

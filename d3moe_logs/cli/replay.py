@@ -68,7 +68,8 @@ def replay(
     from d3moe_logs import __version__
     from d3moe_logs.replay import ReplayOptions, replay_log
     from d3moe_logs.selection import SelectionRule
-    from d3moe_model.planner import TorchPlanner, resolve_checkpoint
+    from d3moe_model.builtin import resolve_checkpoint
+    from d3moe_model.planner import TorchPlanner
 
     rule = SelectionRule.parse(select)
     if rule.understood is not None:

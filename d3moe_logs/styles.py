@@ -35,6 +35,7 @@ its scores, its kinematic features (:func:`d3moe_logs.kinematics.features_dict`)
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -56,7 +57,8 @@ from d3moe_logs.scoring import (
     simulate,
 )
 from d3moe_logs.scoring.constants import EGO_FRONT_LENGTH_M, EGO_HALF_WIDTH_M, SIM_DT_S
-from d3moe_logs.scoring.paths import Polyline, lane_reference_path
+from d3moe_logs.scoring.paths import Polyline, lane_reference_path_in_ego_frame
+from d3moe_logs.scoring.pdm import raw_progress
 from d3moe_logs.scoring.simulate import smoothstep
 
 log = logging.getLogger(__name__)
@@ -93,6 +95,9 @@ _DT = 0.05  # integration step of the speed profiles
 _T_FINE = np.arange(round(TRAJ_STEPS * TRAJ_DT_S / _DT) + 1) * _DT  # 0 .. 4 s
 _KNOT_IDX = np.round(np.arange(1, TRAJ_STEPS + 1) * TRAJ_DT_S / _DT).astype(int)
 _T_SIM = np.arange(round(TRAJ_STEPS * TRAJ_DT_S / SIM_DT_S) + 1) * SIM_DT_S
+_CURVE_GRID_M = 0.5  # spacing of the curve speed limit's arc-length grid (a power of two: exact lookups)
+_LEAD_STRETCH = 8  # segments of a path per bounding box when looking for agents in its corridor
+_RETIME_CHUNK = 32  # keyframes whose candidates are driven together (see paths._LANE_PATH_MEMO_SIZE)
 
 
 # -- the path and its speed limits ---------------------------------------------------------------------------
@@ -116,18 +121,17 @@ class _Path:
 
     def curve_speed_limit(self) -> tuple[np.ndarray, np.ndarray]:
         """(arc-length grid, speed limit): lateral acceleration bound, anticipated by a braking profile."""
-        grid = np.arange(0.0, self.s[-1] + 0.5, 0.5)
+        grid = np.arange(0.0, self.s[-1] + _CURVE_GRID_M, _CURVE_GRID_M)  # exactly k * 0.5 m
         heading = np.interp(grid, self.s, self.heading)
         if len(grid) < 3:
             return grid, np.full(len(grid), np.inf)
         kappa = np.abs(np.gradient(heading, grid))
         kappa = np.convolve(kappa, np.ones(5) / 5.0, mode="same")  # 2.5 m moving average
-        limit = np.sqrt(LAT_ACCEL_LIMIT_MPS2 / np.maximum(kappa, 1e-6))
-        for i in range(len(grid) - 2, -1, -1):  # brake in time for the tighter bends ahead
-            limit[i] = min(
-                limit[i], np.sqrt(limit[i + 1] ** 2 + 2.0 * CURVE_BRAKE_MPS2 * (grid[i + 1] - grid[i]))
-            )
-        return grid, limit
+        raw = np.sqrt(LAT_ACCEL_LIMIT_MPS2 / np.maximum(kappa, 1e-6)).tolist()
+        g = grid.tolist()
+        for i in range(len(g) - 2, -1, -1):  # brake in time for the tighter bends ahead
+            raw[i] = min(raw[i], math.sqrt(raw[i + 1] ** 2 + 2.0 * CURVE_BRAKE_MPS2 * (g[i + 1] - g[i])))
+        return grid, np.array(raw)
 
 
 def _dedupe(s: np.ndarray, xy: np.ndarray, heading: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -202,8 +206,26 @@ def _lead(path: _Path, forecast: AgentForecast) -> tuple[np.ndarray, np.ndarray]
     if line is None or len(forecast) == 0:
         return np.full(n_fine, np.inf), np.zeros(n_fine)
     boxes = forecast.boxes  # (A, 41, 5)
-    s, lat, seg_heading = line.project(boxes[..., :2])  # (A, 41)
     half = boxes[..., ForecastColumn.WIDTH] / 2.0 + EGO_HALF_WIDTH_M + 0.3
+    # only states within the corridor's reach of the path can be in it: test them against its bounding box,
+    # then against the bounding boxes of stretches of it, all grown by that reach
+    reach = float(half.max()) if half.size else 0.0
+    xy = boxes[..., :2]
+    pts = line.points
+    near = forecast.valid & np.all((xy >= pts.min(axis=0) - reach) & (xy <= pts.max(axis=0) + reach), axis=-1)
+    idx = np.flatnonzero(near)
+    if len(idx):
+        cut = np.append(np.arange(0, len(pts) - 1, _LEAD_STRETCH), len(pts) - 1)
+        lo = np.minimum(np.minimum.reduceat(pts[:-1], cut[:-1]), pts[cut[1:]]) - reach  # (K, 2)
+        hi = np.maximum(np.maximum.reduceat(pts[:-1], cut[:-1]), pts[cut[1:]]) + reach
+        q = xy.reshape(-1, 2)[idx][:, None, :]
+        idx = idx[np.any(np.all((q >= lo) & (q <= hi), axis=-1), axis=-1)]
+    s = np.full(near.size, np.nan)
+    lat = np.full(near.size, np.nan)
+    seg_heading = np.zeros(near.size)
+    if len(idx):
+        s[idx], lat[idx], seg_heading[idx] = line.project(xy.reshape(-1, 2)[idx])
+    s, lat, seg_heading = s.reshape(near.shape), lat.reshape(near.shape), seg_heading.reshape(near.shape)
     rear = s - boxes[..., ForecastColumn.LENGTH] / 2.0
     inside = forecast.valid & (np.abs(lat) < half) & (s > 0.0) & (s < path.s[-1] - 1e-6)
     rear = np.where(inside, rear, np.inf)
@@ -229,8 +251,42 @@ class _Candidate:
     fallback: bool = False
 
 
+@dataclass(frozen=True, eq=False)
+class _Family:
+    """Candidates of one rule that share a path: what :meth:`_Scene.retime` needs, and what they are."""
+
+    style: Style
+    rule: str
+    params: list[dict[str, float]]  # one per candidate
+    path: _Path
+    targets: np.ndarray  # (C, len(_T_FINE)) wanted speeds
+    headway_s: np.ndarray  # (C,) time gap to the lead agent
+    stop_m: np.ndarray | None = None  # (C,) stop points (arc length), None: no stop point
+    stop_decel_mps2: np.ndarray | None = None  # (C,) braking towards the stop point
+    stage: int = 0
+    fallback: bool = False
+
+    def candidates(self, poses: np.ndarray) -> list[_Candidate]:
+        return [
+            _Candidate(self.style, self.rule, p, poses[k], stage=self.stage, fallback=self.fallback)
+            for k, p in enumerate(self.params)
+        ]
+
+
+@dataclass(frozen=True, eq=False)
+class _PathLimits:
+    """What limits the speed along one path: the curve limit on an arc-length grid and the lead agent."""
+
+    curve_limit: np.ndarray  # (G,) speed limit at arc lengths k * _CURVE_GRID_M
+    curve_slope: np.ndarray  # (G,) its slope towards the next grid point (np.interp's), 0 at the end
+    lead: np.ndarray  # (len(_T_FINE),) arc length of the lead's rear, inf where there is none
+    lead_speed2: np.ndarray  # (len(_T_FINE),) the square of its speed along the path
+
+
 class _Scene:
-    """What every candidate of one keyframe shares: the logged motion, its path, the lane, the agents."""
+    """What every candidate of one keyframe shares: the logged motion, its path, the lane, the agents.
+
+    The two paths (logged, and moved onto the lane centerline) and their speed limits are built once."""
 
     def __init__(
         self,
@@ -245,108 +301,174 @@ class _Scene:
         self.lane: Polyline | None = None  # the lane centerline ahead, ego frame
         if map_data is not None and map_data.lanes:
             ref_world = local_to_global_se2(pose, logged)[:, :2]
-            found = lane_reference_path(map_data, pose, reference_world_xy=ref_world)
-            if found is not None:
-                self.lane = found[0].to_frame(pose)
+            self.lane = lane_reference_path_in_ego_frame(map_data, pose, reference_world_xy=ref_world)
         v = np.nan_to_num(np.asarray(ego.velocity_mps, dtype=np.float64))
         self.v0 = float(np.hypot(v[0], v[1]))
         self.speed_log_fine = np.interp(_T_FINE, _T_SIM, sim.speed_mps[0])  # logged speed profile
         self.base_xy = np.stack([sim.x_m[0], sim.y_m[0]], axis=-1)  # logged path at 10 Hz
         self.base_heading = sim.heading_rad[0]
+        self._paths: dict[bool, _Path] = {}
+        self._limits: dict[int, _PathLimits] = {}
 
     def path(self, *, centred: bool = False) -> _Path:
-        base = self.base_xy
-        heading = self.base_heading
-        if centred and self.lane is not None:
-            base = _recentred(base, self.lane, max(CENTRE_BLEND_MIN_M, 2.0 * self.v0))
-            heading = _heading_of_points(base, 0.0)
-            heading[0] = self.base_heading[0]
-        seg = np.linalg.norm(np.diff(base, axis=0), axis=1).sum()
-        return _build_path(base, heading, self.lane, extension_m=0.4 * seg + 20.0)
+        centred = centred and self.lane is not None
+        if centred not in self._paths:
+            base = self.base_xy
+            heading = self.base_heading
+            if centred:
+                assert self.lane is not None
+                base = _recentred(base, self.lane, max(CENTRE_BLEND_MIN_M, 2.0 * self.v0))
+                heading = _heading_of_points(base, 0.0)
+                heading[0] = self.base_heading[0]
+            seg = np.linalg.norm(np.diff(base, axis=0), axis=1).sum()
+            self._paths[centred] = _build_path(base, heading, self.lane, extension_m=0.4 * seg + 20.0)
+        return self._paths[centred]
 
-    def retime(
-        self,
-        path: _Path,
-        targets: np.ndarray,
-        *,
-        headway_s: np.ndarray,
-        stop_m: np.ndarray | None = None,
-        stop_decel_mps2: np.ndarray | None = None,
-    ) -> np.ndarray:
-        """(C, 8, 3) poses driving ``path`` at the speeds ``targets`` (C, len(_T_FINE)) within the limits.
+    def limits(self, path: _Path) -> _PathLimits:
+        key = id(path)
+        if key not in self._limits:
+            _, limit = path.curve_speed_limit()
+            slope = np.zeros(len(limit))
+            with np.errstate(invalid="ignore"):
+                slope[:-1] = (limit[1:] - limit[:-1]) / _CURVE_GRID_M
+            slope[~np.isfinite(slope)] = 0.0  # an unlimited path: np.interp gives inf, so does 0 * d + inf
+            lead, lead_speed = _lead(path, self.forecast)
+            speed2 = np.array([v**2 for v in lead_speed.tolist()])  # (Python's square, as the tracker's)
+            self._limits[key] = _PathLimits(limit, slope, lead, speed2)
+        return self._limits[key]
 
-        The wanted speed at each step is the target capped by the speed cap, the curve limit at the current
-        arc length, the time gap to the lead agent and the stop point. A jerk-limited tracker (feed-forward of
-        the wanted speed's change plus a 0.4 s feedback) drives the *offset* from the logged speed profile to
-        the wanted offset, so an unconstrained target is met exactly, the logged motion (which starts at the
-        ego's current speed and acceleration) is kept where nothing asks otherwise, and a change of plan
-        (scaling, braking for a lead) comes in within the acceleration and jerk limits. Near a lead or a stop
-        point the wanted speed falls off linearly with the remaining room (an exponential approach), so the
-        car arrives without a jerk; once halted it stays until the wanted speed rises above 0.3 m/s.
-        """
-        c = targets.shape[0]
-        grid, curve_limit = path.curve_speed_limit()
-        cap = max(SPEED_CAP_MPS, float(self.speed_log_fine.max()))
-        lead, lead_speed = _lead(path, self.forecast)
-        stop = np.full(c, np.inf) if stop_m is None else np.maximum(stop_m, 0.0)
-        stop_decel = np.full(c, STOP_DECEL_MPS2) if stop_decel_mps2 is None else stop_decel_mps2
-        s = np.zeros(c)
-        v = np.full(c, self.v0)
-        s_hist = np.zeros((c, len(_T_FINE)))
-        wanted_prev: np.ndarray | None = None
+    def retime(self, families: Sequence[_Family]) -> list[np.ndarray]:
+        """(C, 8, 3) poses per family: :func:`_retime` for this keyframe alone."""
+        return _retime([(self, f) for f in families])
 
-        def limit_by_room(
-            want: np.ndarray,
-            room: np.ndarray,
-            time_gap: np.ndarray | None,
-            decel: np.ndarray | float,
-            ahead_mps: float = 0.0,
-        ) -> np.ndarray:
+
+def _retime(jobs: Sequence[tuple[_Scene, _Family]]) -> list[np.ndarray]:
+    """(C, 8, 3) poses per (keyframe, family), driving the family's path at its target speeds within the limits.
+
+    The wanted speed at each step is the target capped by the speed cap, the curve limit at the current arc
+    length, the time gap to the lead agent and the stop point. A jerk-limited tracker (feed-forward of the
+    wanted speed's change plus a 0.4 s feedback) drives the *offset* from the logged speed profile to the
+    wanted offset, so an unconstrained target is met exactly, the logged motion (which starts at the ego's
+    current speed and acceleration) is kept where nothing asks otherwise, and a change of plan (scaling,
+    braking for a lead) comes in within the acceleration and jerk limits. Near a lead or a stop point the
+    wanted speed falls off linearly with the remaining room (an exponential approach), so the car arrives
+    without a jerk; once halted it stays until the wanted speed rises above 0.3 m/s.
+
+    Every candidate evolves on its own, so the candidates of many keyframes are driven together, one row
+    each (a row without a lead or a stop point sees infinite room, which limits nothing).
+    """
+    n_t = len(_T_FINE)
+    # rows: candidates without a stop point first, then those with one (a contiguous block)
+    order = sorted(range(len(jobs)), key=lambda k: jobs[k][1].stop_m is not None)
+    sizes = np.array([len(jobs[k][1].params) for k in order], dtype=np.int64)
+    ends = np.cumsum(sizes)
+    starts = ends - sizes
+    c = int(ends[-1]) if len(ends) else 0
+    out: list[np.ndarray] = [np.zeros((0, len(_KNOT_IDX), 3))] * len(jobs)
+    if c == 0:
+        return out
+
+    def per_row(values: Sequence[np.ndarray | float]) -> np.ndarray:
+        """Stack one value (a scalar or a (T,) profile) per job into rows, in row order."""
+        return np.repeat(np.asarray(values, dtype=np.float64), sizes, axis=0)
+
+    scenes = [jobs[k][0] for k in order]
+    fams = [jobs[k][1] for k in order]
+    limits = [sc.limits(f.path) for sc, f in zip(scenes, fams)]
+    # the curve limits of every path, one after the other, and each row's place in them
+    tables: dict[int, int] = {}
+    flat_limit: list[np.ndarray] = []
+    flat_slope: list[np.ndarray] = []
+    n_flat = 0
+    for lim in limits:
+        if id(lim) not in tables:
+            tables[id(lim)] = n_flat
+            flat_limit.append(lim.curve_limit)
+            flat_slope.append(lim.curve_slope)
+            n_flat += len(lim.curve_limit)
+    curve_limit_flat, curve_slope_flat = np.concatenate(flat_limit), np.concatenate(flat_slope)
+    table_at = per_row([float(tables[id(lim)]) for lim in limits])
+    table_last = per_row([float(len(lim.curve_limit) - 1) for lim in limits])
+    lead = per_row([lim.lead for lim in limits]).T.copy()  # (T, C)
+    lead_speed2 = per_row([lim.lead_speed2 for lim in limits]).T.copy()
+    any_lead = np.isfinite(lead).any(axis=1)  # (T,) a step where some row has a lead
+    headway = np.concatenate([f.headway_s for f in fams])
+    caps = [max(SPEED_CAP_MPS, float(sc.speed_log_fine.max())) for sc in scenes]
+    wanted_cap = np.concatenate([np.minimum(f.targets, cap) for f, cap in zip(fams, caps)]).T.copy()  # (T, C)
+    stop = np.full(c, np.inf)
+    first_stop = next((k for k, f in enumerate(fams) if f.stop_m is not None), len(fams))
+    stop_sel = slice(int(starts[first_stop]) if first_stop < len(fams) else c, c)
+    decel: list[np.ndarray] = []
+    for k in range(first_stop, len(fams)):
+        f = fams[k]
+        assert f.stop_m is not None
+        stop[starts[k] : ends[k]] = np.maximum(f.stop_m, 0.0)
+        d = f.stop_decel_mps2
+        decel.append(np.full(sizes[k], STOP_DECEL_MPS2) if d is None else np.asarray(d, dtype=np.float64))
+    b = np.concatenate(decel) if decel else np.zeros(0)
+    stop_two_b, stop_bt = 2.0 * b, b * STOP_APPROACH_S
+    stop_bt2 = stop_bt * stop_bt
+    stop_at = stop[stop_sel]
+    has_stop = stop_sel.start < c
+    lead_bt = STOP_DECEL_MPS2 * STOP_APPROACH_S
+    lead_two_b, lead_bt2 = 2.0 * STOP_DECEL_MPS2, lead_bt * lead_bt
+    jerk_step = MAX_JERK_MPS3 * _DT
+
+    # the logged profile, which the tracker works on the offset from, and the acceleration bounds
+    v_ref = per_row([sc.speed_log_fine for sc in scenes]).T.copy()  # (T, C)
+    a_ref = per_row([np.gradient(sc.speed_log_fine, _DT) for sc in scenes]).T.copy()
+    accel_lo = np.minimum(-MAX_DECEL_MPS2 - a_ref, 0.0)  # (or at least no further out than the logged one)
+    accel_hi = np.maximum(MAX_ACCEL_MPS2 - a_ref, 0.0)
+    s = np.zeros(c)
+    v = per_row([sc.v0 for sc in scenes])
+    s_knots = np.zeros((c, len(_KNOT_IDX)))
+    knot_of = {int(i): k for k, i in enumerate(_KNOT_IDX)}
+    wanted_prev = np.zeros(c)
+    offset = np.zeros(c)  # v - v_ref
+    a_off = np.zeros(c)  # its rate of change
+    stopped = np.zeros(c, dtype=bool)
+    for i in range(1, n_t):
+        # the curve limit at s: np.interp on the path's grid of k * 0.5 m, with np.interp's arithmetic
+        cell = np.floor(s / _CURVE_GRID_M)
+        at = np.clip(cell, 0.0, table_last)
+        k_flat = (table_at + at).astype(np.intp)
+        y0 = curve_limit_flat[k_flat]
+        x0 = at * _CURVE_GRID_M
+        ends_here = (cell >= table_last) | (cell < 0.0) | (s == x0)
+        curve = np.where(ends_here, y0, curve_slope_flat[k_flat] * (s - x0) + y0)
+        want = np.minimum(wanted_cap[i], curve)
+        if any_lead[i]:
             # sqrt(v_ahead^2 + 2 b d + (b T)^2) - b T: fast enough to stop behind whatever is ahead if it
-            # braked at b, braking at (just under) b towards a standing obstacle, an exponential approach with
-            # time constant T in the last metres, and never a deceleration above b on the way
-            room = np.maximum(room, 0.0)
-            bt = decel * STOP_APPROACH_S
-            approach = np.sqrt(ahead_mps**2 + 2.0 * decel * room + bt * bt) - bt
-            if time_gap is not None:
-                approach = np.minimum(approach, room / time_gap)
-            return np.minimum(want, approach)
-
-        v_ref = self.speed_log_fine  # the logged profile: the tracker works on the offset from it
-        a_ref = np.gradient(v_ref, _DT)
-        offset = np.zeros(c)  # v - v_ref
-        a_off = np.zeros(c)  # its rate of change
-        stopped = np.zeros(c, dtype=bool)
-        for i in range(1, len(_T_FINE)):
-            want = np.minimum(np.minimum(targets[:, i], cap), np.interp(s, grid, curve_limit))
-            if np.isfinite(lead[i]):
-                room = lead[i] - s - EGO_FRONT_LENGTH_M - STANDSTILL_GAP_M
-                want = limit_by_room(want, room, headway_s, STOP_DECEL_MPS2, float(lead_speed[i]))
-            if stop_m is not None:
-                want = limit_by_room(want, stop - s, None, stop_decel)
-            want_off = want - v_ref[i]
-            feed = np.zeros(c) if wanted_prev is None else (want_off - wanted_prev) / _DT
-            wanted_prev = want_off
-            command = feed + (want_off - offset) / TRACKING_TIME_S
-            # the total acceleration stays within the limits (or at least no further out than the logged one)
-            command = np.clip(
-                command, min(-MAX_DECEL_MPS2 - a_ref[i], 0.0), max(MAX_ACCEL_MPS2 - a_ref[i], 0.0)
-            )
-            a_off = np.clip(command, a_off - MAX_JERK_MPS3 * _DT, a_off + MAX_JERK_MPS3 * _DT)
-            offset = offset + a_off * _DT
-            v_new = v_ref[i] + offset
-            stopped = (v_new <= 0.0) | (
-                stopped & (want < HALT_RELEASE_MPS)
-            )  # once halted, stay until released
+            # braked at b, braking at (just under) b towards a standing obstacle, an exponential approach
+            # with time constant T in the last metres, and never a deceleration above b on the way
+            room = np.maximum(lead[i] - s - EGO_FRONT_LENGTH_M - STANDSTILL_GAP_M, 0.0)
+            approach = np.sqrt(lead_speed2[i] + lead_two_b * room + lead_bt2) - lead_bt
+            want = np.minimum(want, np.minimum(approach, room / headway))
+        if has_stop:
+            room = np.maximum(stop_at - s[stop_sel], 0.0)
+            want[stop_sel] = np.minimum(want[stop_sel], np.sqrt(stop_two_b * room + stop_bt2) - stop_bt)
+        want_off = want - v_ref[i]
+        feed = (want_off - wanted_prev) / _DT if i > 1 else wanted_prev
+        wanted_prev = want_off
+        command = feed + (want_off - offset) / TRACKING_TIME_S
+        command = np.minimum(np.maximum(command, accel_lo[i]), accel_hi[i])
+        a_off = np.minimum(np.maximum(command, a_off - jerk_step), a_off + jerk_step)
+        offset = offset + a_off * _DT
+        v_new = v_ref[i] + offset
+        stopped = (v_new <= 0.0) | (stopped & (want < HALT_RELEASE_MPS))  # once halted, stay until released
+        if stopped.any():
             offset = np.where(stopped, -v_ref[i], offset)
             a_off = np.where(stopped, -a_ref[i], a_off)
             v_new = np.where(stopped, 0.0, v_new)
-            s = np.minimum(s + 0.5 * (v + v_new) * _DT, stop)
-            v = v_new
-            s_hist[:, i] = s
-        s_knots = s_hist[:, _KNOT_IDX]  # (C, 8)
-        xy, heading = path.at(s_knots)
-        return np.concatenate([xy, wrap_angle(heading)[..., None]], axis=-1)
+        s = np.minimum(s + 0.5 * (v + v_new) * _DT, stop)
+        v = v_new
+        if i in knot_of:
+            s_knots[:, knot_of[i]] = s
+    for k, job in enumerate(order):
+        path = fams[k].path
+        xy, heading = path.at(s_knots[starts[k] : ends[k]])
+        out[job] = np.concatenate([xy, wrap_angle(heading)[..., None]], axis=-1)
+    return out
 
 
 # -- candidate families --------------------------------------------------------------------------------------
@@ -354,53 +476,44 @@ def _blend(scale: float, blend_s: float) -> np.ndarray:
     return 1.0 + (scale - 1.0) * smoothstep(_T_FINE / blend_s)
 
 
-def _aggressive(
-    scene: _Scene, scales: Sequence[float], blends: Sequence[float], fallback: bool
-) -> list[_Candidate]:
+def _aggressive(scene: _Scene, scales: Sequence[float], blends: Sequence[float], fallback: bool) -> _Family:
     path = scene.path()
     combos = [(a, b) for a in scales for b in blends]
-    targets = np.stack([scene.speed_log_fine * _blend(a, b) for a, b in combos])
-    poses = scene.retime(path, targets, headway_s=np.full(len(combos), AGGRESSIVE_HEADWAY_S))
-    rule = "speed_scale_fallback" if fallback else "speed_scale"
-    return [
-        _Candidate(
-            Style.AGGRESSIVE,
-            rule,
+    return _Family(
+        Style.AGGRESSIVE,
+        "speed_scale_fallback" if fallback else "speed_scale",
+        [
             {
                 "scale": a,
                 "blend_s": b,
                 "headway_s": AGGRESSIVE_HEADWAY_S,
                 "extended_along_lane": float(path.extended_along_lane),
-            },
-            poses[k],
-            fallback=fallback,
-        )
-        for k, (a, b) in enumerate(combos)
-    ]
+            }
+            for a, b in combos
+        ],
+        path,
+        np.stack([scene.speed_log_fine * _blend(a, b) for a, b in combos]),
+        np.full(len(combos), AGGRESSIVE_HEADWAY_S),
+        fallback=fallback,
+    )
 
 
-def _gap_keep(scene: _Scene, scales: Sequence[float], blend_s: float, fallback: bool) -> list[_Candidate]:
-    path = scene.path()
+def _gap_keep(scene: _Scene, scales: Sequence[float], blend_s: float, fallback: bool) -> _Family:
     combos = [(b, h) for b in scales for h in CONSERVATIVE_HEADWAYS_S]
-    targets = np.stack([scene.speed_log_fine * _blend(b, blend_s) for b, _ in combos])
-    poses = scene.retime(path, targets, headway_s=np.array([h for _, h in combos]))
-    rule = "gap_keep_fallback" if fallback else "gap_keep"
-    return [
-        _Candidate(
-            Style.CONSERVATIVE,
-            rule,
-            {"scale": b, "blend_s": blend_s, "headway_s": h},
-            poses[k],
-            stage=1,
-            fallback=fallback,
-        )
-        for k, (b, h) in enumerate(combos)
-    ]
+    return _Family(
+        Style.CONSERVATIVE,
+        "gap_keep_fallback" if fallback else "gap_keep",
+        [{"scale": b, "blend_s": blend_s, "headway_s": h} for b, h in combos],
+        scene.path(),
+        np.stack([scene.speed_log_fine * _blend(b, blend_s) for b, _ in combos]),
+        np.array([h for _, h in combos]),
+        stage=1,
+        fallback=fallback,
+    )
 
 
-def _decel_centre(scene: _Scene) -> list[_Candidate]:
+def _decel_centre(scene: _Scene) -> _Family:
     centred = scene.lane is not None
-    path = scene.path(centred=centred)
     out_targets, params = [], []
     for frac in DECEL_FINAL_FRACTIONS:
         dv = scene.v0 * (1.0 - frac)
@@ -410,13 +523,18 @@ def _decel_centre(scene: _Scene) -> list[_Candidate]:
         params.append(
             {"final_speed_fraction": frac, "decel_s": duration, "centred": float(centred), "headway_s": 2.0}
         )
-    poses = scene.retime(path, np.stack(out_targets), headway_s=np.full(len(params), 2.0))
-    return [
-        _Candidate(Style.CONSERVATIVE, "decel_centre", p, poses[k], stage=2) for k, p in enumerate(params)
-    ]
+    return _Family(
+        Style.CONSERVATIVE,
+        "decel_centre",
+        params,
+        scene.path(centred=centred),
+        np.stack(out_targets),
+        np.full(len(params), 2.0),
+        stage=2,
+    )
 
 
-def _truncate(scene: _Scene) -> list[_Candidate]:
+def _truncate(scene: _Scene) -> _Family:
     """Stop early along the logged path: where braking at b (1.5-3 m/s^2) from now would stop the car, and at
     80 / 60 % of the logged distance; only stops short of the logged end are truncations."""
     path = scene.path()
@@ -431,21 +549,21 @@ def _truncate(scene: _Scene) -> list[_Candidate]:
     options += [(f * logged_len, STOP_DECEL_MPS2) for f in STOP_FRACTIONS]
     stops = np.array([d for d, _ in options])
     decels = np.array([b for _, b in options])
-    targets = np.repeat(scene.speed_log_fine[None], len(options), axis=0)
-    poses = scene.retime(
-        path, targets, headway_s=np.full(len(options), 2.0), stop_m=stops, stop_decel_mps2=decels
-    )
     fraction = stops / logged_len if logged_len > 1e-6 else np.zeros(len(options))
-    return [
-        _Candidate(
-            Style.CONSERVATIVE,
-            "truncate",
-            {"stop_distance_m": float(d), "stop_fraction": float(f), "stop_decel_mps2": float(b)},
-            poses[k],
-            stage=3,
-        )
-        for k, (d, f, b) in enumerate(zip(stops, fraction, decels))
-    ]
+    return _Family(
+        Style.CONSERVATIVE,
+        "truncate",
+        [
+            {"stop_distance_m": float(d), "stop_fraction": float(f), "stop_decel_mps2": float(b)}
+            for d, f, b in zip(stops, fraction, decels)
+        ],
+        path,
+        np.repeat(scene.speed_log_fine[None], len(options), axis=0),
+        np.full(len(options), 2.0),
+        stop_m=stops,
+        stop_decel_mps2=decels,
+        stage=3,
+    )
 
 
 # -- selection -----------------------------------------------------------------------------------------------
@@ -499,31 +617,61 @@ def build_style_pool(
         )
     pose = ego.world_pose_se2 if world_pose_se2 is None else np.asarray(world_pose_se2, dtype=np.float64)
     use_map = map if map is not None and not map.is_empty else None
-    scene = _Scene(ego, logged, forecast, use_map, pose)
+    kf = _Keyframe(token, int(timestamp_ns), ego, logged, forecast, use_map, pose, scorer)
+    return _choose(kf, _retime([(kf.scene, f) for f in kf.families]))
 
+
+class _Keyframe:
+    """One keyframe's inputs, its scene and its candidate families (before they are driven)."""
+
+    def __init__(
+        self,
+        token: str,
+        timestamp_ns: int,
+        ego: EgoState,
+        logged: np.ndarray,
+        forecast: AgentForecast,
+        use_map: MapData | None,
+        pose: np.ndarray,
+        scorer: ScorerMode,
+    ) -> None:
+        self.token, self.timestamp_ns, self.ego, self.logged = token, timestamp_ns, ego, logged
+        self.forecast, self.map, self.pose, self.scorer = forecast, use_map, pose, scorer
+        scene = _Scene(ego, logged, forecast, use_map, pose)
+        self.scene = scene
+        self.families = [
+            _aggressive(scene, AGGRESSIVE_SCALES, AGGRESSIVE_BLEND_S, fallback=False),
+            _aggressive(scene, AGGRESSIVE_FALLBACK_SCALES, (FALLBACK_BLEND_S,), fallback=True),
+            _gap_keep(scene, CONSERVATIVE_SCALES, CONSERVATIVE_BLEND_S, fallback=False),
+            _decel_centre(scene),
+            _truncate(scene),
+            _gap_keep(scene, CONSERVATIVE_FALLBACK_SCALES, FALLBACK_BLEND_S, fallback=True),
+        ]
+
+
+def _choose(kf: _Keyframe, family_poses: Sequence[np.ndarray]) -> StylePool:
+    """Score the keyframe's candidates (driven: ``family_poses``, one (C, 8, 3) per family) and keep one per
+    style; see the module docstring."""
+    token, ego, logged, forecast, use_map, pose = kf.token, kf.ego, kf.logged, kf.forecast, kf.map, kf.pose
     normal = _Candidate(Style.NORMAL, "logged", {}, logged)
-    aggressive = _aggressive(scene, AGGRESSIVE_SCALES, AGGRESSIVE_BLEND_S, fallback=False)
-    aggressive += _aggressive(scene, AGGRESSIVE_FALLBACK_SCALES, (FALLBACK_BLEND_S,), fallback=True)
-    conservative = _gap_keep(scene, CONSERVATIVE_SCALES, CONSERVATIVE_BLEND_S, fallback=False)
-    conservative += _decel_centre(scene) + _truncate(scene)
-    conservative += _gap_keep(scene, CONSERVATIVE_FALLBACK_SCALES, FALLBACK_BLEND_S, fallback=True)
-    pool = [normal, *aggressive, *conservative]
+    pool = [normal]
+    for fam, fam_poses in zip(kf.families, family_poses):
+        pool += fam.candidates(fam_poses)
     poses = np.stack([c.poses for c in pool])
 
-    def score(cands: np.ndarray, normaliser: float | None) -> ScoreResult:
-        return score_trajectories(
-            cands,
-            ego,
-            forecast,
-            map=use_map,
-            world_pose_se2=pose,
-            reference_poses=logged,
-            ep_normaliser_m=normaliser,
-        )
-
-    normal_progress = float(score(logged[None], None).progress_m[0])  # EP relative to the logged drive
-    result = score(poses, normal_progress)
-    rows = result.as_dicts()
+    # EP relative to the logged drive: its raw progress, measured as the scorer measures it
+    normal_progress = float(
+        raw_progress(logged[None], ego, map=use_map, world_pose_se2=pose, reference_poses=logged)[0]
+    )
+    result = score_trajectories(
+        poses,
+        ego,
+        forecast,
+        map=use_map,
+        world_pose_se2=pose,
+        reference_poses=logged,
+        ep_normaliser_m=normal_progress,
+    )
     mean_speed = trajectory_features(poses)[:, Feature.MEAN_SPEED_MPS]
     comfortable = result.comfort == 1.0
     clean = _clean(result)
@@ -569,15 +717,15 @@ def build_style_pool(
                 log.warning("style pool %s: even the mildest conservative fallback fails comfort", token)
 
     trajectories = (
-        _to_style_trajectory(pool[agg_idx], rows[agg_idx]),
-        _to_style_trajectory(normal, rows[0]),
-        _to_style_trajectory(pool[con_idx], rows[con_idx]),
+        _to_style_trajectory(pool[agg_idx], result.as_dict(agg_idx)),
+        _to_style_trajectory(normal, result.as_dict(0)),
+        _to_style_trajectory(pool[con_idx], result.as_dict(con_idx)),
     )
     log.debug(
         "style pool %s: aggressive %s %s, conservative %s %s",
         token, pool[agg_idx].rule, pool[agg_idx].params, pool[con_idx].rule, pool[con_idx].params,
     )  # fmt: skip
-    return StylePool(int(timestamp_ns), token, trajectories, scorer=str(scorer))
+    return StylePool(kf.timestamp_ns, token, trajectories, scorer=str(kf.scorer))
 
 
 def _has_full_future(ego_states: Sequence[EgoState], i: int) -> bool:
@@ -606,10 +754,19 @@ def style_pools_for_sequence(
     if len(ego_states) != len(agents):
         raise ValueError(f"{len(ego_states)} ego states but {len(agents)} agent frames")
     mode = ScorerMode(scorer)
-    out: list[StylePool | None] = []
+    use_map = map if map is not None and not map.is_empty else None
+    out: list[StylePool | None] = [None] * len(ego_states)
+    pending: list[tuple[int, _Keyframe]] = []
+
+    def flush() -> None:  # drive the pending keyframes' candidates together, then choose per keyframe
+        jobs = [(kf.scene, f) for _, kf in pending for f in kf.families]
+        driven = iter(_retime(jobs))
+        for i, kf in pending:
+            out[i] = _choose(kf, [next(driven) for _ in kf.families])
+        pending.clear()
+
     for i, ego in enumerate(ego_states):
         if not _has_full_future(ego_states, i):
-            out.append(None)
             continue
         future_states = ego_states[i + 1 : i + 1 + TRAJ_STEPS]
         logged = global_to_local_se2(ego.world_pose_se2, np.stack([e.world_pose_se2 for e in future_states]))
@@ -619,17 +776,17 @@ def style_pools_for_sequence(
             )
         else:
             forecast = causal_forecast(agents[i])
-        out.append(
-            build_style_pool(
-                token=ego.token,
-                timestamp_ns=ego.timestamp_ns,
-                ego=ego,
-                logged_future=logged,
-                forecast=forecast,
-                map=map,
-                scorer=mode,
+        if forecast.mode != mode:
+            log.warning(
+                "style pool %s: forecast built in %s mode but scorer says %s", ego.token, forecast.mode, mode
             )
+        kf = _Keyframe(
+            ego.token, int(ego.timestamp_ns), ego, logged, forecast, use_map, ego.world_pose_se2, mode
         )
+        pending.append((i, kf))
+        if len(pending) >= _RETIME_CHUNK:
+            flush()
+    flush()
     built = sum(p is not None for p in out)
     log.info("style pools: %d of %d keyframes (the rest lack a full 4 s future)", built, len(out))
     return out

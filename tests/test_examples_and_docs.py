@@ -36,5 +36,11 @@ def test_every_command_is_in_the_readme_with_help() -> None:
     for name in COMMANDS:
         assert re.search(rf"`{name}( |`)", readme), f"README does not document {name}"
         res = runner.invoke(cli, [name, "--help"], catch_exceptions=False)
-        assert res.exit_code == 0 and "Example" in res.output or "Commands:" in res.output, name
+        assert res.exit_code == 0, name
+        assert "Example" in res.output or "Commands:" in res.output, name  # groups list their subcommands
+        sub = re.findall(r"^  (\w+)\s", res.output.split("Commands:")[1], flags=re.M) if "Commands:" in res.output else []
+        for s in sub:
+            sres = runner.invoke(cli, [name, s, "--help"], catch_exceptions=False)
+            assert sres.exit_code == 0 and "Example" in sres.output, f"{name} {s}"
+            assert f"{name} {s}" in readme, f"README does not document {name} {s}"
     assert "d3moe-logs demo" in readme and "python -m pytest -q" in readme

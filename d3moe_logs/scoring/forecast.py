@@ -25,7 +25,7 @@ from enum import IntEnum, StrEnum
 import numpy as np
 
 from d3moe_logs.contract import BoxColumn
-from d3moe_logs.geometry import global_to_local_se2, local_to_global_se2, wrap_angle
+from d3moe_logs.geometry import wrap_angle
 from d3moe_logs.records import Agents, EgoState
 from d3moe_logs.scoring.constants import AGENT_CLASSES, SIM_DT_S, SIM_STEPS, STATIC_CLASSES
 
@@ -171,63 +171,137 @@ def oracle_forecast(
     for ego_k, agents_k in future:
         frames.append(((int(ego_k.timestamp_ns) - t0) * 1e-9, ego_k.world_pose_se2, agents_k))
 
-    # track id -> list of (time, x, y, yaw, vx, vy) in the current ego frame; first sighting's size and class
-    samples: dict[str, list[np.ndarray]] = {}
-    first: dict[str, tuple[float, float, str]] = {}
+    # every sighting as a row (time, x, y, yaw, vx, vy) in the current ego frame, with its track's index;
+    # tracks are numbered in order of first sighting, which also gives their size and class
+    kept: list[tuple[int, np.ndarray, float, np.ndarray]] = []  # (frame, rows kept, time, pose)
+    track_of_row: list[int] = []
+    index: dict[str, int] = {}
     order: list[str] = []
+    first: list[tuple[float, float, str]] = []
     for k, (time_s, pose_k, agents_k) in enumerate(frames):
         if len(agents_k) == 0:
             continue
         b = agents_k.boxes
-        local_k = np.stack([b[:, BoxColumn.X], b[:, BoxColumn.Y], b[:, BoxColumn.YAW]], axis=-1)
-        in_now = global_to_local_se2(origin, local_to_global_se2(pose_k, local_k))  # (A_k, 3)
-        dyaw = float(pose_k[2] - origin[2])
-        c, s = np.cos(dyaw), np.sin(dyaw)
-        v = np.nan_to_num(agents_k.velocities_mps[:, :2])
-        v_now = np.stack([c * v[:, 0] - s * v[:, 1], s * v[:, 0] + c * v[:, 1]], axis=-1)
         seen: set[str] = set()
+        keep: list[int] = []
         for i, raw_id in enumerate(agents_k.track_ids):
             tid = raw_id if raw_id else f"\x00untracked:{k}:{i}"
             if tid in seen:
                 log.debug("track %r appears twice at keyframe %d; keeping the first box", tid, k)
                 continue
             seen.add(tid)
-            if tid not in samples:
-                samples[tid] = []
-                first[tid] = (float(b[i, BoxColumn.LENGTH]), float(b[i, BoxColumn.WIDTH]), agents_k.names[i])
+            if tid not in index:
+                index[tid] = len(order)
                 order.append(tid)
-            samples[tid].append(np.array([time_s, *in_now[i], *v_now[i]]))
+                first.append((float(b[i, BoxColumn.LENGTH]), float(b[i, BoxColumn.WIDTH]), agents_k.names[i]))
+            keep.append(i)
+            track_of_row.append(index[tid])
+        kept.append((k, np.asarray(keep, dtype=np.int64), time_s, np.asarray(pose_k, dtype=np.float64)))
 
     t = _times_s()
     n = len(order)
     boxes = np.zeros((n, SIM_STEPS, len(ForecastColumn)))
     velocities = np.zeros((n, SIM_STEPS, 2))
     valid = np.zeros((n, SIM_STEPS), dtype=bool)
-    names: list[str] = []
-    for a, tid in enumerate(order):
-        arr = np.stack(samples[tid])  # (S, 6)
-        arr = arr[np.argsort(arr[:, 0], kind="stable")]
-        times = arr[:, 0]
+    if n:
+        samples = _sightings_in_frame(
+            origin, [(frames[k][2], keep, t_k, pose) for k, keep, t_k, pose in kept]
+        )
+        track = np.asarray(track_of_row, dtype=np.int64)
+        srt = np.lexsort((samples[:, 0], track))  # by track, then time (stable: frame order breaks ties)
+        samples, track = samples[srt], track[srt]
+        count = np.bincount(track, minlength=n)
+        start = np.cumsum(count) - count
+        slot = np.arange(len(track)) - start[track]
+        # (n, S) per track, padded with its last sample (zero steps: nothing to unwrap or interpolate)
+        pad = np.repeat((start + count - 1)[:, None], int(count.max()), axis=1)
+        pad[track, slot] = np.arange(len(track))
+        per_track = samples[pad]  # (n, S, 6)
+        per_track[..., 3] = np.unwrap(per_track[..., 3], axis=1)
+        times = np.where(np.arange(pad.shape[1])[None] < count[:, None], per_track[..., 0], np.inf)
         eps = 1e-6
-        valid[a] = (t >= times[0] - eps) & (t <= times[-1] + eps)
-        yaw = np.unwrap(arr[:, 3])
-        for col, values in (
-            (ForecastColumn.X, arr[:, 1]),
-            (ForecastColumn.Y, arr[:, 2]),
-            (ForecastColumn.YAW, yaw),
-        ):
-            boxes[a, :, col] = np.interp(t, times, values)
-        boxes[a, :, ForecastColumn.YAW] = wrap_angle(boxes[a, :, ForecastColumn.YAW])
-        velocities[a, :, 0] = np.interp(t, times, arr[:, 4])
-        velocities[a, :, 1] = np.interp(t, times, arr[:, 5])
-        length, width, name = first[tid]
-        boxes[a, :, ForecastColumn.LENGTH] = length
-        boxes[a, :, ForecastColumn.WIDTH] = width
-        names.append(name)
+        t_last = per_track[np.arange(n), count - 1, 0]
+        valid[:] = (t[None] >= per_track[:, :1, 0] - eps) & (t[None] <= t_last[:, None] + eps)
+        values = _interp_rows(t, times, per_track[..., 1:], count)  # (n, 41, 5): x, y, yaw, vx, vy
+        boxes[:, :, ForecastColumn.X] = values[..., 0]
+        boxes[:, :, ForecastColumn.Y] = values[..., 1]
+        boxes[:, :, ForecastColumn.YAW] = wrap_angle(values[..., 2])
+        velocities[:] = values[..., 3:]
+        boxes[:, :, ForecastColumn.LENGTH] = np.array([f[0] for f in first])[:, None]
+        boxes[:, :, ForecastColumn.WIDTH] = np.array([f[1] for f in first])[:, None]
+    names = [f[2] for f in first]
     track_ids = tuple("" if tid.startswith("\x00untracked:") else tid for tid in order)
     static = np.array([is_static_class(nm) for nm in names], dtype=bool)
     velocities[static] = 0.0  # static objects do not move (their logged jitter is not motion)
     return AgentForecast.build(boxes, velocities, valid, names, track_ids, ScorerMode.ORACLE)
+
+
+def _sightings_in_frame(
+    origin: np.ndarray, frames: Sequence[tuple[Agents, np.ndarray, float, np.ndarray]]
+) -> np.ndarray:
+    """(R, 6) rows (time, x, y, yaw, vx, vy) in ``origin``'s frame of the boxes ``rows`` of each frame's
+    agents (given in the frame of ``pose``): :func:`local_to_global_se2` then :func:`global_to_local_se2`,
+    with the same per-frame trigonometry, for every frame at once."""
+    per_row: list[np.ndarray] = []
+    for agents, keep, time_s, pose in frames:
+        x0, y0, h0 = pose
+        dyaw = float(pose[2] - origin[2])
+        consts = [time_s, x0, y0, h0, np.cos(h0), np.sin(h0), np.cos(dyaw), np.sin(dyaw)]
+        b = agents.boxes[keep]
+        v = agents.velocities_mps[keep, :2]
+        per_row.append(
+            np.concatenate(
+                [
+                    np.broadcast_to(np.array(consts, dtype=np.float64), (len(keep), len(consts))),
+                    b[:, [BoxColumn.X, BoxColumn.Y, BoxColumn.YAW]],
+                    v,
+                ],
+                axis=1,
+            )
+        )
+    r = np.concatenate(per_row)
+    time_s, x0, y0, h0, c, s, cd, sd, px, py, ph, vx, vy = r.T
+    wx = x0 + c * px - s * py  # local_to_global_se2
+    wy = y0 + s * px + c * py
+    wh = wrap_angle(ph + h0)
+    ox, oy, oh = np.asarray(origin, dtype=np.float64)
+    oc, os_ = np.cos(oh), np.sin(oh)
+    dx, dy = wx - ox, wy - oy  # global_to_local_se2
+    vx, vy = np.nan_to_num(vx), np.nan_to_num(vy)
+    return np.stack(
+        [
+            time_s,
+            oc * dx + os_ * dy,
+            -os_ * dx + oc * dy,
+            wrap_angle(wh - oh),
+            cd * vx - sd * vy,
+            sd * vx + cd * vy,
+        ],
+        axis=-1,
+    )
+
+
+def _interp_rows(x: np.ndarray, xp: np.ndarray, fp: np.ndarray, count: np.ndarray) -> np.ndarray:
+    """(n, len(x), C): ``np.interp(x, xp[a, :count[a]], fp[a, :count[a], c])`` for every row a and column c
+    at once, with numpy's own arithmetic (the same cases, the same rounding). ``xp`` (n, S) sorted, padded
+    with +inf; ``fp`` (n, S, C)."""
+    n, width = xp.shape
+    j = np.sum(xp[:, None, :] <= x[None, :, None], axis=2) - 1  # (n, X) last sample at or before x
+    rows = np.arange(n)[:, None]
+    j0 = np.clip(j, 0, width - 1)
+    j1 = np.minimum(j0 + 1, width - 1)
+    x0, x1 = xp[rows, j0][..., None], xp[rows, j1][..., None]  # (n, X, 1)
+    y0, y1 = fp[rows, j0], fp[rows, j1]  # (n, X, C)
+    xx = x[None, :, None]
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        out = (y1 - y0) / (x1 - x0) * (xx - x0) + y0
+    out = np.where(x0 == xx, y0, out)
+    last = (count - 1)[:, None]
+    out = np.where((j >= last)[..., None], fp[rows, last], out)
+    out = np.where((j < 0)[..., None], fp[:, :1], out)
+    for a, col in zip(*np.nonzero(np.isnan(out).any(axis=1))):  # numpy retries the other end on a NaN
+        out[a, :, col] = np.interp(x, xp[a, : count[a]], fp[a, : count[a], col])
+    return out
 
 
 __all__ = [

@@ -26,7 +26,7 @@ import numpy as np
 from d3moe_logs.geometry import wrap_angle
 from d3moe_logs.maps import MapData
 from d3moe_logs.scoring.constants import EGO_CIRCUMRADIUS_M
-from d3moe_logs.scoring.paths import LaneIndex, Polyline, SortedPoints, lane_index
+from d3moe_logs.scoring.paths import LaneIndex, Polyline, SegmentGrid, lane_index
 from d3moe_logs.scoring.simulate import SimulatedStates, footprint_corners
 
 _ALIGNED_RAD = np.pi / 2.0
@@ -42,6 +42,8 @@ class MapGeometry:
     )  # the drivable area shrunk by the ego's circumradius: a centre in it has all corners in
     intersections: Any | None  # union of intersection polygons and lanes flagged in_intersection
     lanes: LaneIndex
+    lane_grid: SegmentGrid  # the lanes' centerlines, each with its half width as radius
+    lane_of_line: np.ndarray  # (G,) the lane (index in ``lanes``) of each of the grid's lines
 
 
 _GEOMETRY: weakref.WeakKeyDictionary[MapData, MapGeometry] = weakref.WeakKeyDictionary()
@@ -77,7 +79,12 @@ def map_geometry(map_data: MapData) -> MapGeometry:
     for g in (drivable, core, intersections):
         if g is not None:
             shapely.prepare(g)
-    geom = MapGeometry(drivable, core, intersections, index)
+    lane_of_line = np.array([i for i, line in enumerate(index.lines) if line is not None], dtype=np.int64)
+    grid = SegmentGrid(
+        [index.lines[i] for i in lane_of_line],  # type: ignore[misc]
+        [index.lanes[i].width_m / 2.0 for i in lane_of_line],
+    )
+    geom = MapGeometry(drivable, core, intersections, index, grid, lane_of_line)
     _GEOMETRY[map_data] = geom
     return geom
 
@@ -96,22 +103,51 @@ class EgoAreas:
         non_drivable: np.ndarray,
         oncoming: np.ndarray,
         center_in_intersection: np.ndarray,
-        rear_in_intersection: np.ndarray,
+        rear_in_intersection: np.ndarray | None,
         has_drivable: bool,
         has_lanes: bool,
         states: SimulatedStates,
         world_pose_se2: np.ndarray,
         lanes: tuple[tuple[Polyline, float], ...],
+        lane_grid: SegmentGrid | None = None,
+        lane_lines: np.ndarray | None = None,
+        intersections: Any | None = None,
     ) -> None:
         self.non_drivable = non_drivable
         self.oncoming = oncoming
         self.center_in_intersection = center_in_intersection
-        self.rear_in_intersection = rear_in_intersection
+        self._rear_in_intersection = rear_in_intersection  # None: computed when asked
+        self._intersections = intersections  # (the geometry to ask, then)
         self.has_drivable = has_drivable
         self.has_lanes = has_lanes
         self._states = states
         self._pose = world_pose_se2
         self._lanes = lanes  # nearby lane centerlines (world) with their half widths
+        if lane_grid is None or lane_lines is None:  # index the given lanes themselves
+            lane_grid = SegmentGrid([line for line, _ in lanes], [w for _, w in lanes])
+            lane_lines = np.ones(len(lanes), dtype=bool)
+        self._grid = lane_grid  # a grid holding (at least) those lanes ...
+        self._grid_lines = lane_lines  # ... (G,) bool: its lines that are among them
+
+    @property
+    def rear_in_intersection(self) -> np.ndarray:
+        """(N, T) bool: the rear axle in an intersection (TTC's "in an intersection")."""
+        if self._rear_in_intersection is None:
+            rears = _to_world(self._pose, np.stack([self._states.x_m, self._states.y_m], axis=-1))
+            self._rear_in_intersection = (
+                _in_geometry(self._intersections, rears)
+                if self._intersections is not None
+                else np.zeros(self._states.x_m.shape, dtype=bool)
+            )
+        return self._rear_in_intersection
+
+    def rear_in_intersection_at(self, n_idx: np.ndarray, t_idx: np.ndarray) -> np.ndarray:
+        """(P,) bool: :attr:`rear_in_intersection` at these (candidate, state) pairs only."""
+        if self._rear_in_intersection is not None or self._intersections is None:
+            return self.rear_in_intersection[n_idx, t_idx]
+        st = self._states
+        rears = _to_world(self._pose, np.stack([st.x_m[n_idx, t_idx], st.y_m[n_idx, t_idx]], axis=-1))
+        return _in_geometry(self._intersections, rears)
 
     def multiple_lanes_at(self, n_idx: np.ndarray, t_idx: np.ndarray | int) -> np.ndarray:
         """(P,) bool: at these (candidate, state) pairs, more than one lane holds a corner and none holds
@@ -123,16 +159,17 @@ class EgoAreas:
             self._pose,
             footprint_corners(st.x_m[n_arr, t_arr], st.y_m[n_arr, t_arr], st.heading_rad[n_arr, t_arr]),
         )  # (P, 4, 2)
-        with_corner = np.zeros(len(n_arr), dtype=np.int64)
-        with_all = np.zeros(len(n_arr), dtype=bool)
-        if len(n_arr) == 0:
-            return with_all
-        points = SortedPoints(corners)
-        for line, half_w in self._lanes:
-            inside, _, _ = line.project_near(points, half_w, flat_ends=True)  # (P, 4)
-            n_in = inside.sum(axis=-1)
-            with_corner += n_in > 0
-            with_all |= n_in == 4
+        p = len(n_arr)
+        if p == 0:
+            return np.zeros(0, dtype=bool)
+        q, seg, _ = self._grid.near(corners.reshape(-1, 2), flat_ends=True, line_mask=self._grid_lines)
+        n_lines = max(1, self._grid.n_lines)
+        corner_line = np.unique(q * n_lines + self._grid.line_of[seg])  # (corner, lane) inside
+        corner, line = np.divmod(corner_line, n_lines)
+        row_line, n_in = np.unique((corner // 4) * n_lines + line, return_counts=True)  # corners per lane
+        row = row_line // n_lines
+        with_corner = np.bincount(row, minlength=p)  # lanes holding at least one corner
+        with_all = np.bincount(row[n_in == 4], minlength=p) > 0  # a lane holding all four
         return (with_corner > 1) & ~with_all
 
     def multiple_lanes(self) -> np.ndarray:
@@ -163,7 +200,6 @@ def ego_areas(states: SimulatedStates, map_data: MapData, world_pose_se2: np.nda
     geom = map_geometry(map_data)
     pose = np.asarray(world_pose_se2, dtype=np.float64)
     centres = _to_world(pose, states.centers())  # (N, T, 2)
-    rears = _to_world(pose, np.stack([states.x_m, states.y_m], axis=-1))  # (N, T, 2)
     heading_w = states.heading_rad + pose[2]
     shape = states.x_m.shape
 
@@ -182,33 +218,40 @@ def ego_areas(states: SimulatedStates, map_data: MapData, world_pose_se2: np.nda
             non_drivable[edge] = ~_in_geometry(geom.drivable, corners).all(axis=-1)
     if geom.intersections is not None:
         centre_inter = _in_geometry(geom.intersections, centres)
-        rear_inter = _in_geometry(geom.intersections, rears)
     else:
         centre_inter = np.zeros(shape, dtype=bool)
-        rear_inter = np.zeros(shape, dtype=bool)
 
     flat_centres = centres.reshape(-1, 2)
     lo = flat_centres.min(axis=0) - EGO_CIRCUMRADIUS_M
     hi = flat_centres.max(axis=0) + EGO_CIRCUMRADIUS_M
     lanes: list[tuple[Polyline, float]] = []
-    for i in geom.lanes.near((lo[0], lo[1], hi[0], hi[1])):
+    near = geom.lanes.near((lo[0], lo[1], hi[0], hi[1]))
+    for i in near:
         line = geom.lanes.lines[int(i)]
         if line is not None:
             lanes.append((line, geom.lanes.lanes[int(i)].width_m / 2.0))
+    near_mask = np.zeros(len(geom.lanes.lanes), dtype=bool)
+    near_mask[near] = True
+    grid_lines = near_mask[geom.lane_of_line]  # (G,) the grid's lines among the nearby lanes
     in_aligned_lane = np.zeros(shape, dtype=bool)
-    centre_set = SortedPoints(centres)
-    for line, half_w in lanes:
-        inside_c, _, lane_heading = line.project_near(centre_set, half_w, flat_ends=True)  # (N, T)
-        in_aligned_lane |= inside_c & (np.abs(wrap_angle(heading_w - lane_heading)) < _ALIGNED_RAD)
+    if lanes:
+        # per (centre, nearby lane) holding it: the lane's direction at its nearest segment
+        p_idx, _, seg = geom.lane_grid.nearest_per_line(flat_centres, flat_ends=True, line_mask=grid_lines)
+        lane_heading = geom.lane_grid.heading[seg]
+        aligned = np.abs(wrap_angle(heading_w.reshape(-1)[p_idx] - lane_heading)) < _ALIGNED_RAD
+        in_aligned_lane.reshape(-1)[p_idx[aligned]] = True
     has_lanes = len(lanes) > 0
     return EgoAreas(
         non_drivable=np.asarray(non_drivable, dtype=bool),
         oncoming=~in_aligned_lane if has_lanes else np.zeros(shape, dtype=bool),
         center_in_intersection=centre_inter,
-        rear_in_intersection=rear_inter,
+        rear_in_intersection=None,  # computed for the pairs TTC asks about
         has_drivable=geom.drivable is not None,
         has_lanes=has_lanes,
         states=states,
         world_pose_se2=pose,
         lanes=tuple(lanes),
+        lane_grid=geom.lane_grid,
+        lane_lines=grid_lines,
+        intersections=geom.intersections,
     )

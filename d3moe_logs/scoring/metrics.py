@@ -159,82 +159,93 @@ _COS_AHEAD = float(np.cos(AHEAD_ANGLE_RAD))
 _COS_BEHIND = float(np.cos(BEHIND_ANGLE_RAD))
 
 
-class _EgoAt:
-    """The ego at one state for all candidates: rear axle, heading and footprint centre, each (N,)."""
-
-    def __init__(self, states: SimulatedStates, t: int) -> None:
-        self.h = states.heading_rad[:, t]
-        self.rx = states.x_m[:, t]
-        self.ry = states.y_m[:, t]
-        self.cx = self.rx + EGO_REAR_AXLE_TO_CENTER_M * np.cos(self.h)
-        self.cy = self.ry + EGO_REAR_AXLE_TO_CENTER_M * np.sin(self.h)
+_PAIR_BUDGET = 1 << 21  # candidates x agents x states tested in one vectorised broad-phase pass
 
 
 class _PairFinder:
-    """Finds the (candidate, agent) pairs whose footprints intersect at one agent state.
+    """Finds the (candidate, agent, state) triples whose footprints intersect, for many states at once.
 
-    Broad phase in float32 on preallocated (N, A) buffers: agents nowhere near the candidates' bounding box
-    are dropped, then bounding circles; the separating-axis test runs in float64 on the surviving pairs only.
-    Invalid agent states are moved to infinity and non-moving candidates passed as NaN, so neither needs a
-    mask.
+    Broad phase: agents nowhere near the candidates' bounding box at a state are dropped, then bounding
+    circles in float32; the separating-axis test runs in float64 on the surviving triples only. Invalid agent
+    states are moved to infinity, so they need no mask.
     """
 
-    def __init__(self, forecast: AgentForecast, n: int) -> None:
+    def __init__(self, forecast: AgentForecast) -> None:
         b = forecast.boxes  # (A, T, 5)
         self.boxes = b
         self.half_len = b[..., ForecastColumn.LENGTH] / 2.0  # (A, T)
         self.half_wid = b[..., ForecastColumn.WIDTH] / 2.0
-        reach = EGO_CIRCUMRADIUS_M + np.hypot(self.half_len, self.half_wid)
-        self.reach = reach
-        self.reach2 = (reach**2).astype(np.float32)
+        self.reach = EGO_CIRCUMRADIUS_M + np.hypot(self.half_len, self.half_wid)
+        self.reach2 = (self.reach**2).astype(np.float32)
         self.bx = np.where(forecast.valid, b[..., ForecastColumn.X], np.inf).astype(np.float32)
         self.by = np.where(forecast.valid, b[..., ForecastColumn.Y], np.inf).astype(np.float32)
-        a = len(forecast)
-        self._buf1 = np.empty((n, a), dtype=np.float32)
-        self._buf2 = np.empty((n, a), dtype=np.float32)
-        self._mask = np.empty((n, a), dtype=bool)
 
     def pairs(
-        self, cx: np.ndarray, cy: np.ndarray, h: np.ndarray, t: int, active: np.ndarray, rows: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Index arrays (candidates, agents) of intersecting pairs among the candidates ``rows``.
+        self,
+        cx: np.ndarray,
+        cy: np.ndarray,
+        h: np.ndarray,
+        t_agent: np.ndarray,
+        active: np.ndarray,
+        rows: np.ndarray,
+        usable: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Index arrays (candidates, agents, columns) of intersecting triples among the candidates ``rows``.
 
-        ``cx, cy, h`` (N,) are the candidates' footprint centres and headings; ``active`` (N, A) masks pairs
-        to consider at all.
+        ``cx, cy, h`` (N, J): the candidates' footprint centres and headings, column j tested against the
+        agents at state ``t_agent[j]``; ``active`` (N, A) masks the pairs to consider, ``usable`` (N, J) the
+        (candidate, column) cells.
         """
         empty = np.zeros(0, dtype=np.int64)
-        r = len(rows)
-        if r == 0:
-            return empty, empty
-        px, py = cx[rows], cy[rows]
-        lo_x, hi_x, lo_y, hi_y = px.min(), px.max(), py.min(), py.max()
-        bx, by, reach = self.bx[:, t], self.by[:, t], self.reach[:, t]
-        alive = np.flatnonzero(
-            (bx >= lo_x - reach) & (bx <= hi_x + reach) & (by >= lo_y - reach) & (by <= hi_y + reach)
+        if len(rows) == 0 or len(t_agent) == 0:
+            return empty, empty, empty
+        px, py = cx[rows], cy[rows]  # (R, J)
+        bx, by, reach = self.bx[:, t_agent], self.by[:, t_agent], self.reach[:, t_agent]  # (A, J)
+        alive = (
+            (bx >= px.min(axis=0) - reach)
+            & (bx <= px.max(axis=0) + reach)
+            & (by >= py.min(axis=0) - reach)
+            & (by <= py.max(axis=0) + reach)
         )
-        k = len(alive)
-        if k == 0:
-            return empty, empty
-        b1, b2, m = self._buf1[:r, :k], self._buf2[:r, :k], self._mask[:r, :k]
-        np.subtract(px.astype(np.float32)[:, None], bx[alive][None], out=b1)
+        a_k, j_k = np.nonzero(alive)  # (K,) agent and column of each surviving (agent, column)
+        if len(a_k) == 0:
+            return empty, empty, empty
+        b1 = px.astype(np.float32)[:, j_k] - bx[a_k, j_k][None]  # (R, K)
         np.square(b1, out=b1)
-        np.subtract(py.astype(np.float32)[:, None], by[alive][None], out=b2)
+        b2 = py.astype(np.float32)[:, j_k] - by[a_k, j_k][None]
         np.square(b2, out=b2)
         b1 += b2
-        np.less_equal(b1, self.reach2[alive, t][None], out=m)
-        m &= active[np.ix_(rows, alive)]
-        flat = np.flatnonzero(m)
-        if len(flat) == 0:
-            return empty, empty
-        r_local, a_local = np.divmod(flat, k)
-        n_idx, a_idx = rows[r_local], alive[a_local]
-        boxes = self.boxes[a_idx, t]
+        m = b1 <= self.reach2[a_k, t_agent[j_k]][None]
+        m &= active[rows][:, a_k]
+        if usable is not None:
+            m &= usable[rows][:, j_k]
+        r_local, k_local = np.nonzero(m)
+        if len(r_local) == 0:
+            return empty, empty, empty
+        n_idx, a_idx, j_idx = rows[r_local], a_k[k_local], j_k[k_local]
+        t_idx = t_agent[j_idx]
+        boxes = self.boxes[a_idx, t_idx]
         hit = boxes_overlap(
-            cx[n_idx], cy[n_idx], h[n_idx], EGO_HALF_LENGTH_M, EGO_HALF_WIDTH_M,
+            cx[n_idx, j_idx], cy[n_idx, j_idx], h[n_idx, j_idx], EGO_HALF_LENGTH_M, EGO_HALF_WIDTH_M,
             boxes[:, ForecastColumn.X], boxes[:, ForecastColumn.Y], boxes[:, ForecastColumn.YAW],
-            self.half_len[a_idx, t], self.half_wid[a_idx, t],
+            self.half_len[a_idx, t_idx], self.half_wid[a_idx, t_idx],
         )  # fmt: skip
-        return n_idx[hit], a_idx[hit]
+        return n_idx[hit], a_idx[hit], j_idx[hit]
+
+
+def _first_per_pair(n_idx: np.ndarray, a_idx: np.ndarray, j_idx: np.ndarray, n_agents: int) -> np.ndarray:
+    """Indices of the earliest column's hit of each (candidate, agent) pair."""
+    key = n_idx * n_agents + a_idx
+    order = np.lexsort((j_idx, key))
+    k = key[order]
+    first = np.ones(len(k), dtype=bool)
+    first[1:] = k[1:] != k[:-1]
+    return order[first]
+
+
+def _columns_per_chunk(n_rows: int, n_agents: int) -> int:
+    """How many states (columns) one broad-phase pass takes, within :data:`_PAIR_BUDGET`."""
+    return max(1, _PAIR_BUDGET // max(1, n_rows * n_agents))
 
 
 def initially_overlapping(states: SimulatedStates, forecast: AgentForecast) -> np.ndarray:
@@ -270,50 +281,62 @@ def no_at_fault_collision(
     drivable area (with a map), always without a map. A track in a not-at-fault collision is ignored for that
     candidate from then on. At fault: 0 against vehicles, pedestrians and bicycles, 0.5 against static
     objects. NAVSIM reads the track's speed from its first sighting; here it is the speed at that state.
+
+    Only the first overlap of each (candidate, track) pair can change anything -- an at-fault one scores the
+    pair, a not-at-fault one ends it -- so the states are searched all at once (in chunks) and only each
+    pair's first overlap is classified.
     """
     n, a = len(states), len(forecast)
     nc = np.ones(n)
     first_time = np.full(n, np.inf)
     if a == 0 or n == 0:
         return nc, first_time
-    active = np.ones(
-        (n, a), dtype=bool
-    )  # False once a pair is ignored (initial overlap, not-at-fault collision)
+    active = np.ones((n, a), dtype=bool)  # False once a pair is ignored (initial overlap, not-at-fault)
     active[:, ignored] = False
     static = forecast.is_static
     speeds = forecast.speeds_mps
     pair_score = np.where(static, NC_SCORE_STATIC, NC_SCORE_AGENT)
-    finder = _PairFinder(forecast, n)
-    for t in range(states.x_m.shape[1]):
-        ego = _EgoAt(states, t)
+    finder = _PairFinder(forecast)
+    centres = states.centers()
+    cx, cy, h = centres[..., 0], centres[..., 1], states.heading_rad
+    n_t = states.x_m.shape[1]
+    t0 = 0
+    while t0 < n_t:
         rows = np.flatnonzero(nc > NC_SCORE_AGENT)  # a candidate at the lowest score cannot change any more
-        n_idx, a_idx = finder.pairs(ego.cx, ego.cy, ego.h, t, active, rows)
+        if len(rows) == 0:
+            break
+        ts = np.arange(t0, min(n_t, t0 + _columns_per_chunk(len(rows), a)))
+        t0 = int(ts[-1]) + 1
+        n_idx, a_idx, j_idx = finder.pairs(cx[:, ts], cy[:, ts], h[:, ts], ts, active, rows)
         if len(n_idx) == 0:
             continue
+        first = _first_per_pair(n_idx, a_idx, j_idx, a)
+        n_idx, a_idx, t = n_idx[first], a_idx[first], ts[j_idx[first]]
         boxes = forecast.boxes[a_idx, t]
+        rx, ry, hh = states.x_m[n_idx, t], states.y_m[n_idx, t], h[n_idx, t]
         ego_stopped = states.speed_mps[n_idx, t] <= COLLISION_STOPPED_SPEED_MPS
         track_stopped = static[a_idx] | (speeds[a_idx, t] <= COLLISION_STOPPED_SPEED_MPS)
-        rel = _relative_cos(
-            ego.rx[n_idx], ego.ry[n_idx], ego.h[n_idx], boxes[:, ForecastColumn.X], boxes[:, ForecastColumn.Y]
-        )
+        rel = _relative_cos(rx, ry, hh, boxes[:, ForecastColumn.X], boxes[:, ForecastColumn.Y])
         behind = rel < _COS_BEHIND  # NaN compares false
-        hh = ego.h[n_idx]
-        front_x = ego.rx[n_idx] + EGO_FRONT_LENGTH_M * np.cos(hh)
-        front_y = ego.ry[n_idx] + EGO_FRONT_LENGTH_M * np.sin(hh)
+        front_x = rx + EGO_FRONT_LENGTH_M * np.cos(hh)
+        front_y = ry + EGO_FRONT_LENGTH_M * np.sin(hh)
         front = boxes_overlap(  # the front bumper as a zero-length box
             front_x, front_y, hh, 0.0, EGO_HALF_WIDTH_M,
             boxes[:, ForecastColumn.X], boxes[:, ForecastColumn.Y], boxes[:, ForecastColumn.YAW],
             boxes[:, ForecastColumn.LENGTH] / 2.0, boxes[:, ForecastColumn.WIDTH] / 2.0,
         )  # fmt: skip
-        if areas is None:
-            lateral_counts = np.ones(len(n_idx), dtype=bool)
-        else:
-            lateral_counts = areas.non_drivable[n_idx, t] | areas.multiple_lanes_at(n_idx, t)
         moving = ~ego_stopped & ~track_stopped
+        lateral = moving & ~behind & ~front  # at fault only when the lateral collision counts
+        lateral_counts = np.ones(len(n_idx), dtype=bool)
+        if areas is not None:
+            lateral_counts = areas.non_drivable[n_idx, t]
+            ask = np.flatnonzero(lateral & ~lateral_counts)
+            if len(ask):
+                lateral_counts[ask] = areas.multiple_lanes_at(n_idx[ask], t[ask])
         at_fault = ~ego_stopped & (track_stopped | (moving & ~behind & (front | lateral_counts)))
         f_n, f_a = n_idx[at_fault], a_idx[at_fault]
         np.minimum.at(nc, f_n, pair_score[f_a])
-        np.minimum.at(first_time, f_n, t * SIM_DT_S)
+        np.minimum.at(first_time, f_n, t[at_fault] * SIM_DT_S)
         active[n_idx[~at_fault], a_idx[~at_fault]] = False
     return nc, first_time
 
@@ -329,44 +352,59 @@ def time_to_collision(
     agent is ahead (within 30 degrees of the heading from the rear axle), or -- when the ego straddles lanes,
     leaves the drivable area or is in an intersection -- is not behind (150 degrees); other hits mark the
     track as ignored for that candidate (NAVSIM's ``temp_collided_track_ids``). Without a map only "ahead"
-    counts.
+    counts. The (state, push) tests run in NAVSIM's order, all at once (in chunks): only each pair's first hit
+    can matter -- it either fails the candidate or ends the pair.
     """
     n, a = len(states), len(forecast)
     ttc = np.ones(n)
     if a == 0 or n == 0:
         return ttc
     n_t = states.x_m.shape[1]
-    offsets = list(range(0, int(round(TTC_HORIZON_S / SIM_DT_S)), TTC_PROJECTION_STRIDE))  # [0, 3, 6, 9]
+    offsets = np.arange(0, int(round(TTC_HORIZON_S / SIM_DT_S)), TTC_PROJECTION_STRIDE)  # [0, 3, 6, 9]
+    n_states = max(0, n_t - int(offsets.max()))
+    t_of = np.repeat(np.arange(n_states), len(offsets))  # (J,) column j: state t_of[j] pushed by k_of[j]
+    k_of = np.tile(offsets, n_states)
     active = np.ones((n, a), dtype=bool)
     active[:, ignored] = False
     moving = states.speed_mps >= TTC_STOPPED_SPEED_MPS
-    finder = _PairFinder(forecast, n)
-    for t in range(n_t - max(offsets)):
-        h = states.heading_rad[:, t]
-        c, s = np.cos(h), np.sin(h)
-        rx, ry = states.x_m[:, t], states.y_m[:, t]
-        for k in offsets:
-            rows = np.flatnonzero(moving[:, t] & (ttc > 0.0))  # a candidate already at 0 is settled
-            push = states.speed_mps[:, t] * k * SIM_DT_S
-            cx = rx + (EGO_REAR_AXLE_TO_CENTER_M + push) * c
-            cy = ry + (EGO_REAR_AXLE_TO_CENTER_M + push) * s
-            n_idx, a_idx = finder.pairs(cx, cy, h, t + k, active, rows)
-            if len(n_idx) == 0:
-                continue
-            boxes = forecast.boxes[a_idx, t + k]
-            rel = _relative_cos(
-                rx[n_idx], ry[n_idx], h[n_idx], boxes[:, ForecastColumn.X], boxes[:, ForecastColumn.Y]
-            )
-            counts = rel > _COS_AHEAD
-            if areas is not None:
-                undecided = ~counts & ~(rel < _COS_BEHIND)
-                if undecided.any():
-                    nu = n_idx[undecided]
-                    special = areas.non_drivable[nu, t] | areas.rear_in_intersection[nu, t]
-                    special |= areas.multiple_lanes_at(nu, t)
-                    counts[undecided] = special
-            ttc[n_idx[counts]] = 0.0
-            active[n_idx[~counts], a_idx[~counts]] = False
+    finder = _PairFinder(forecast)
+    heading = states.heading_rad
+    cos_h, sin_h = np.cos(heading), np.sin(heading)
+    j0, n_cols = 0, len(t_of)
+    while j0 < n_cols:
+        rows = np.flatnonzero(ttc > 0.0)  # a candidate already at 0 is settled
+        if len(rows) == 0:
+            break
+        js = np.arange(j0, min(n_cols, j0 + _columns_per_chunk(len(rows), a)))
+        j0 = int(js[-1]) + 1
+        t, k = t_of[js], k_of[js]
+        push = states.speed_mps[:, t] * k * SIM_DT_S  # (N, J)
+        cx = states.x_m[:, t] + (EGO_REAR_AXLE_TO_CENTER_M + push) * cos_h[:, t]
+        cy = states.y_m[:, t] + (EGO_REAR_AXLE_TO_CENTER_M + push) * sin_h[:, t]
+        n_idx, a_idx, j_idx = finder.pairs(cx, cy, heading[:, t], t + k, active, rows, moving[:, t])
+        if len(n_idx) == 0:
+            continue
+        first = _first_per_pair(n_idx, a_idx, j_idx, a)
+        n_idx, a_idx, j_idx = n_idx[first], a_idx[first], j_idx[first]
+        tt = t[j_idx]
+        boxes = forecast.boxes[a_idx, tt + k[j_idx]]
+        rel = _relative_cos(
+            states.x_m[n_idx, tt], states.y_m[n_idx, tt], heading[n_idx, tt],
+            boxes[:, ForecastColumn.X], boxes[:, ForecastColumn.Y],
+        )  # fmt: skip
+        counts = rel > _COS_AHEAD
+        if areas is not None:
+            undecided = np.flatnonzero(~counts & ~(rel < _COS_BEHIND))
+            if len(undecided):
+                nu, tu = n_idx[undecided], tt[undecided]
+                special = areas.non_drivable[nu, tu]
+                special[~special] = areas.rear_in_intersection_at(nu[~special], tu[~special])
+                ask = np.flatnonzero(~special)
+                if len(ask):
+                    special[ask] = areas.multiple_lanes_at(nu[ask], tu[ask])
+                counts[undecided] = special
+        ttc[n_idx[counts]] = 0.0
+        active[n_idx[~counts], a_idx[~counts]] = False
     return ttc
 
 
@@ -387,15 +425,14 @@ def lane_keeping(states: SimulatedStates, centerline: Polyline, areas: EgoAreas)
     consecutive states); states inside an intersection neither count nor reset the run.
     """
     centres = states.centers()
-    near, _, _ = centerline.project_near(centres, LANE_KEEPING_DEVIATION_M)
-    exceed = ~near
+    exceed = ~centerline.near_mask(centres, LANE_KEEPING_DEVIATION_M)
     need = int(np.ceil(LANE_KEEPING_WINDOW_S / SIM_DT_S - 1e-9))
-    run = np.zeros(len(states), dtype=np.int64)
-    failed = np.zeros(len(states), dtype=bool)
-    for t in range(centres.shape[1]):
-        inside = areas.center_in_intersection[:, t]
-        run = np.where(inside, run, np.where(exceed[:, t], run + 1, 0))
-        failed |= run >= need
+    inside = areas.center_in_intersection
+    count = exceed & ~inside  # extends the run
+    reset = ~exceed & ~inside  # ends it
+    total = np.cumsum(count, axis=1)  # (N, T) states counted so far
+    at_reset = np.maximum.accumulate(np.where(reset, total, 0), axis=1)  # ... up to the last reset
+    failed = np.any(total - at_reset >= need, axis=1)
     return np.where(failed, 0.0, 1.0)
 
 

@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import logging
 import weakref
+from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -30,9 +32,9 @@ log = logging.getLogger(__name__)
 
 _MIN_SEGMENT_M = 1e-6
 _CHUNK_ELEMENTS = 1 << 21  # points x segments evaluated at once by Polyline.project
-_PROJECT_MARGIN_M = (
-    50.0  # Polyline.project first searches the segments this close to the points' bounding box
-)
+_DENSE_PROJECT_ELEMENTS = 1 << 14  # below this many points x segments Polyline.project tests them all
+_PROJECT_MARGIN_M = 10.0  # ... else it first searches the segments this close to the points' bounding box
+_DENSE_GRID_CELLS = 1 << 20  # a SegmentGrid with at most this many cells keeps a cell table
 _DENSE_NEAR_ELEMENTS = 1 << 17  # project_near handles fewer points x segments than this in one dense pass
 
 
@@ -89,10 +91,18 @@ class Polyline:
     def length_m(self) -> float:
         return float(self.cumulative_m[-1])
 
-    @property
+    @cached_property
     def segment_headings(self) -> np.ndarray:
+        """(M - 1,) heading of each segment (read-only, computed once)."""
         d = np.diff(self.points, axis=0)
-        return np.arctan2(d[:, 1], d[:, 0])
+        out = np.arctan2(d[:, 1], d[:, 0])
+        out.setflags(write=False)
+        return out
+
+    @cached_property
+    def _segment_boxes(self) -> tuple[np.ndarray, np.ndarray]:
+        """(M - 1, 2) lower and upper corners of each segment's bounding box."""
+        return np.minimum(self.points[:-1], self.points[1:]), np.maximum(self.points[:-1], self.points[1:])
 
     def extended(self, *, back_m: float = 0.0, forward_m: float = 0.0) -> Polyline:
         """Straight extensions before the first and after the last point, along the end segments."""
@@ -121,6 +131,10 @@ class Polyline:
         shape = pts.shape[:-1]
         flat = pts.reshape(-1, 2)
         n_seg = len(self.points) - 1
+        if 0 < len(flat) * n_seg <= _DENSE_PROJECT_ELEMENTS:
+            # few enough to test every segment at once: the same nearest segment as the search below
+            s, lat, seg = self._project_dense(flat)
+            return s.reshape(shape), lat.reshape(shape), self.segment_headings[seg].reshape(shape)
         s_out = np.zeros(len(flat))
         lat_out = np.zeros(len(flat))
         seg_out = np.zeros(len(flat), dtype=np.int64)
@@ -128,8 +142,7 @@ class Polyline:
             return s_out.reshape(shape), lat_out.reshape(shape), np.zeros(shape)
         lo_xy = flat.min(axis=0) - _PROJECT_MARGIN_M
         hi_xy = flat.max(axis=0) + _PROJECT_MARGIN_M
-        seg_lo = np.minimum(self.points[:-1], self.points[1:])
-        seg_hi = np.maximum(self.points[:-1], self.points[1:])
+        seg_lo, seg_hi = self._segment_boxes
         near = np.flatnonzero(np.all((seg_hi >= lo_xy) & (seg_lo <= hi_xy), axis=1))
         if len(near) == 0 or len(near) == n_seg:
             self._project_into(flat, np.arange(n_seg), s_out, lat_out, seg_out)
@@ -141,6 +154,29 @@ class Polyline:
             self._project_into(flat[again], np.arange(n_seg), s2, lat2, seg2)
             s_out[again], lat_out[again], seg_out[again] = s2, lat2, seg2
         return s_out.reshape(shape), lat_out.reshape(shape), self.segment_headings[seg_out].reshape(shape)
+
+    @cached_property
+    def _segments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(M - 1, 2) segment starts and directions, their squared and plain lengths (as _project_into's)."""
+        a = self.points[:-1]
+        d = self.points[1:] - a
+        len2 = np.einsum("sk,sk->s", d, d)
+        return a, d, len2, np.sqrt(len2)
+
+    def _project_dense(self, flat: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`_project_into` against every segment in one pass: (arc length, lateral offset, segment)."""
+        a, d, seg_len2, seg_len = self._segments
+        rel = flat[:, None, :] - a[None, :, :]  # (P, S, 2)
+        u = np.minimum(np.maximum(np.einsum("psk,sk->ps", rel, d) / seg_len2, 0.0), 1.0)
+        off = rel - u[..., None] * d[None]
+        dist2 = np.einsum("psk,psk->ps", off, off)
+        best = np.argmin(dist2, axis=1)
+        rows = np.arange(len(flat))
+        s = self.cumulative_m[best] + u[rows, best] * seg_len[best]
+        ob = off[rows, best]
+        db = d[best]
+        cross = db[:, 0] * ob[:, 1] - db[:, 1] * ob[:, 0]
+        return s, np.sign(cross) * np.sqrt(dist2[rows, best]), best
 
     def _project_into(
         self, flat: np.ndarray, segs: np.ndarray, s_out: np.ndarray, lat_out: np.ndarray, seg_out: np.ndarray
@@ -270,6 +306,33 @@ class Polyline:
         heading = self.segment_headings[segs[best]]
         return found.reshape(sp.shape), s_val.reshape(sp.shape), heading.reshape(sp.shape)
 
+    def near_mask(self, points: np.ndarray, radius_m: float, *, flat_ends: bool = False) -> np.ndarray:
+        """(...) bool: which of (..., 2) ``points`` lie within ``radius_m`` of the polyline -- the "found" of
+        :meth:`project_near` -- from a :class:`SegmentGrid` of the stretch of segments near the points (the
+        whole polyline's grid is kept)."""
+        pts = np.asarray(points, dtype=np.float64)
+        flat = pts.reshape(-1, 2)
+        found = np.zeros(len(flat), dtype=bool)
+        if len(flat) == 0:
+            return found.reshape(pts.shape[:-1])
+        seg_lo, seg_hi = self._segment_boxes
+        lo, hi = flat.min(axis=0), flat.max(axis=0)
+        segs = np.flatnonzero(np.all((seg_hi + radius_m >= lo) & (seg_lo - radius_m <= hi), axis=1))
+        if len(segs) == 0:
+            return found.reshape(pts.shape[:-1])
+        first, last = int(segs[0]), int(segs[-1])
+        if first == 0 and last == len(self.points) - 2 or flat_ends:
+            grids = _GRIDS.setdefault(self, {})
+            grid = grids.get(float(radius_m))
+            if grid is None:
+                grid = grids[float(radius_m)] = SegmentGrid([self], [radius_m])
+        else:  # no point is near a segment outside first..last
+            stretch = Polyline(self.points[first : last + 2], self.cumulative_m[first : last + 2])
+            grid = SegmentGrid([stretch], [radius_m])
+        p_idx, _, _ = grid.near(flat, flat_ends=flat_ends)
+        found[p_idx] = True
+        return found.reshape(pts.shape[:-1])
+
     def interpolate(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Points (..., 2) and segment headings (...) at arc lengths ``s`` (clipped to the polyline)."""
         sq = np.clip(np.asarray(s, dtype=np.float64), 0.0, self.length_m)
@@ -285,6 +348,156 @@ class Polyline:
         return out
 
 
+_GRIDS: weakref.WeakKeyDictionary[Polyline, dict[float, SegmentGrid]] = weakref.WeakKeyDictionary()
+
+
+class SegmentGrid:
+    """The segments of one or more polylines bucketed in a uniform grid: exact "within r of this polyline"
+    tests for many points at once (every lane of a map, a reference path).
+
+    Each segment is registered in every cell that its bounding box, grown by its polyline's radius, touches
+    (long segments piece by piece, so a 200 m extension does not fill its whole bounding box); a point is
+    then tested against the segments of its own cell only. A point within r of a segment lies in that grown
+    box, so no segment is missed: the answers equal :meth:`Polyline.project_near`'s, which tests every
+    segment near the points' bounding box. Among equally near segments of one polyline the first counts.
+    """
+
+    def __init__(
+        self, lines: Sequence[Polyline], radii_m: Sequence[float] | np.ndarray, *, cell_m: float | None = None
+    ) -> None:
+        radii = np.asarray(radii_m, dtype=np.float64).reshape(len(lines))
+        n_seg = np.array([len(line.points) - 1 for line in lines], dtype=np.int64)
+        self.n_lines = len(lines)
+        self.line_of = np.repeat(np.arange(len(lines)), n_seg)  # (S,) polyline of each segment
+        first_seg = np.cumsum(n_seg) - n_seg
+        self.local = np.arange(int(n_seg.sum())) - np.repeat(first_seg, n_seg)  # (S,) index in its polyline
+        self.first = self.local == 0
+        self.last = self.local == np.repeat(n_seg - 1, n_seg)
+        if len(lines):
+            a = np.concatenate([line.points[:-1] for line in lines])
+            b = np.concatenate([line.points[1:] for line in lines])
+            self.heading = np.concatenate([line.segment_headings for line in lines])
+        else:
+            a = b = np.zeros((0, 2))
+            self.heading = np.zeros(0)
+        self.a = a
+        self.d = b - a
+        self.len2 = np.einsum("sk,sk->s", self.d, self.d)
+        self.radius2 = radii * radii  # (L,)
+        seg_r = radii[self.line_of] + 1e-6  # registration margin: rounding of the pieces' ends
+        seg_len = np.sqrt(self.len2)
+        reach = float(radii.max()) if len(radii) else 0.0
+        typical = float(np.median(seg_len)) if len(seg_len) else 1.0
+        self.cell_m = float(cell_m) if cell_m is not None else max(1.0, reach, typical)
+        # pieces of at most one cell along each segment
+        n_piece = np.maximum(1, np.ceil(seg_len / self.cell_m).astype(np.int64))
+        seg_of_piece = np.repeat(np.arange(len(a)), n_piece)
+        k = np.arange(int(n_piece.sum())) - np.repeat(np.cumsum(n_piece) - n_piece, n_piece)
+        f0 = (k / n_piece[seg_of_piece])[:, None]
+        f1 = ((k + 1) / n_piece[seg_of_piece])[:, None]
+        p0 = a[seg_of_piece] + f0 * self.d[seg_of_piece]
+        p1 = a[seg_of_piece] + f1 * self.d[seg_of_piece]
+        r = seg_r[seg_of_piece][:, None]
+        lo = np.minimum(p0, p1) - r
+        hi = np.maximum(p0, p1) + r
+        self.origin = lo.min(axis=0) if len(lo) else np.zeros(2)
+        ilo = np.floor((lo - self.origin) / self.cell_m).astype(np.int64)
+        ihi = np.floor((hi - self.origin) / self.cell_m).astype(np.int64)
+        self.n_cells = (ihi.max(axis=0) + 1) if len(ihi) else np.zeros(2, dtype=np.int64)
+        span = ihi - ilo + 1  # (pieces, 2)
+        count = span[:, 0] * span[:, 1]
+        piece = np.repeat(np.arange(len(lo)), count)
+        j = np.arange(int(count.sum())) - np.repeat(np.cumsum(count) - count, count)
+        cx = ilo[piece, 0] + j % span[piece, 0]
+        cy = ilo[piece, 1] + j // span[piece, 0]
+        n_s = max(1, len(a))
+        pairs = np.sort((cx * int(self.n_cells[1]) + cy) * n_s + seg_of_piece[piece])  # (cell, segment) keys
+        if len(pairs):
+            pairs = pairs[np.concatenate([[True], pairs[1:] != pairs[:-1]])]
+        cell = pairs // n_s
+        new_cell = np.ones(len(cell), dtype=bool)
+        new_cell[1:] = cell[1:] != cell[:-1]
+        starts = np.flatnonzero(new_cell)
+        self.cell_keys = cell[starts]
+        self.cell_start = starts
+        self.cell_end = np.append(starts[1:], len(pairs))
+        self.cell_segs = pairs % n_s
+        n_cells_total = int(self.n_cells[0]) * int(self.n_cells[1])
+        self._dense: tuple[np.ndarray, np.ndarray] | None = None  # cell -> (start, count), small grids only
+        if 0 < n_cells_total <= _DENSE_GRID_CELLS:
+            start = np.zeros(n_cells_total, dtype=np.int64)
+            count = np.zeros(n_cells_total, dtype=np.int64)
+            start[self.cell_keys] = self.cell_start
+            count[self.cell_keys] = self.cell_end - self.cell_start
+            self._dense = (start, count)
+        # per segment, flat: start, direction, squared length, squared radius, bounds of u (flat ends)
+        self._ax, self._ay = a[:, 0].copy(), a[:, 1].copy()
+        self._dx, self._dy = self.d[:, 0].copy(), self.d[:, 1].copy()
+        self._r2 = self.radius2[self.line_of]
+        self._u_lo = np.where(self.first, 0.0, -np.inf)
+        self._u_hi = np.where(self.last, 1.0, np.inf)
+
+    def near(
+        self, points: np.ndarray, *, flat_ends: bool = False, line_mask: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(point index, segment index, squared distance) of every (point, segment) pair within the segment's
+        polyline radius, over (P, 2) ``points``; ``line_mask`` (L,) limits the polylines. With ``flat_ends``
+        a point beyond either end of its polyline does not count (as :meth:`Polyline.project_near`)."""
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        empty = (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros(0))
+        if len(pts) == 0 or len(self.cell_keys) == 0:
+            return empty
+        idx = np.floor((pts - self.origin) / self.cell_m)
+        inside = np.all((idx >= 0) & (idx < self.n_cells), axis=1)
+        p_in = np.flatnonzero(inside)
+        key = idx[p_in, 0].astype(np.int64) * int(self.n_cells[1]) + idx[p_in, 1].astype(np.int64)
+        if self._dense is not None:
+            first_of, count = self._dense[0][key], self._dense[1][key]
+        else:
+            pos = np.minimum(np.searchsorted(self.cell_keys, key), len(self.cell_keys) - 1)
+            hit = self.cell_keys[pos] == key
+            p_in, pos = p_in[hit], pos[hit]
+            first_of, count = self.cell_start[pos], self.cell_end[pos] - self.cell_start[pos]
+        p_idx = np.repeat(p_in, count)
+        seg = self.cell_segs[np.repeat(first_of - (np.cumsum(count) - count), count) + np.arange(len(p_idx))]
+        if line_mask is not None and not line_mask.all():
+            keep = line_mask[self.line_of[seg]]
+            p_idx, seg = p_idx[keep], seg[keep]
+        dx, dy = self._dx[seg], self._dy[seg]
+        rel_x = pts[:, 0][p_idx] - self._ax[seg]
+        rel_y = pts[:, 1][p_idx] - self._ay[seg]
+        u_raw = (rel_x * dx + rel_y * dy) / self.len2[seg]
+        u = np.minimum(np.maximum(u_raw, 0.0), 1.0)
+        off_x = rel_x - u * dx
+        off_y = rel_y - u * dy
+        dist2 = off_x * off_x + off_y * off_y
+        ok = dist2 <= self._r2[seg]
+        if flat_ends:
+            ok &= (u_raw >= self._u_lo[seg]) & (u_raw <= self._u_hi[seg])
+        return p_idx[ok], seg[ok], dist2[ok]
+
+    def nearest_per_line(
+        self, points: np.ndarray, *, flat_ends: bool = False, line_mask: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(point index, polyline index, nearest segment index): one row per (point, polyline) within reach."""
+        p_idx, seg, dist2 = self.near(points, flat_ends=flat_ends, line_mask=line_mask)
+        line = self.line_of[seg]
+        # pairs come sorted by point, then segment (segments are numbered polyline by polyline), so each
+        # (point, polyline) group is a contiguous run: its first minimum is the nearest segment
+        new = np.ones(len(seg), dtype=bool)
+        new[1:] = (p_idx[1:] != p_idx[:-1]) | (line[1:] != line[:-1])
+        starts = np.flatnonzero(new)
+        if len(starts) == 0:
+            return p_idx, line, seg
+        group = np.cumsum(new) - 1
+        best = np.minimum.reduceat(dist2, starts)
+        at_min = np.flatnonzero(dist2 == best[group])
+        first = np.ones(len(at_min), dtype=bool)
+        first[1:] = group[at_min[1:]] != group[at_min[:-1]]
+        sel = at_min[first]
+        return p_idx[sel], line[sel], seg[sel]
+
+
 def straight_path() -> Polyline:
     """The ego's x axis, from behind the ego to far ahead: the reference when nothing better is known."""
     out = Polyline.from_points(np.array([[-PATH_BACK_EXTENSION_M, 0.0], [PATH_FORWARD_EXTENSION_M, 0.0]]))
@@ -296,13 +509,21 @@ def pose_path(poses: np.ndarray, *, point_offset_m: float = 0.0) -> Polyline | N
     """The path of an ego-frame (K, 3) trajectory with the origin prepended, each point moved
     ``point_offset_m`` along its heading (the footprint centre for the rear axle's 1.461 m), extended at
     both ends."""
+    line = pose_line(poses, point_offset_m=point_offset_m)
+    if line is None:
+        return None
+    return line.extended(back_m=PATH_BACK_EXTENSION_M, forward_m=PATH_FORWARD_EXTENSION_M)
+
+
+def pose_line(poses: np.ndarray, *, point_offset_m: float = 0.0) -> Polyline | None:
+    """:func:`pose_path` before its extensions; None where that is None (shorter than 0.5 m)."""
     p = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
     full = np.concatenate([np.zeros((1, 3)), p], axis=0)
     pts = full[:, :2] + point_offset_m * np.stack([np.cos(full[:, 2]), np.sin(full[:, 2])], axis=-1)
     line = Polyline.from_points(pts)
     if line is None or line.length_m < 0.5:
         return None
-    return line.extended(back_m=PATH_BACK_EXTENSION_M, forward_m=PATH_FORWARD_EXTENSION_M)
+    return line
 
 
 # -- lanes ---------------------------------------------------------------------------------------------------
@@ -396,6 +617,33 @@ def _pick_successor(
     return options[int(np.argmin(turns))]
 
 
+_LANE_PATH_MEMO_KEY = "scoring.lane_reference_path"
+_LANE_PATH_MEMO_SIZE = 64  # the style pool asks for a batch of keyframes, then the scorer again per keyframe
+
+
+def _lane_path_memo(
+    map_data: MapData, world_pose_se2: np.ndarray, reference_world_xy: np.ndarray | None
+) -> dict[str, object]:
+    """The memo entry of one (pose, reference) query, in ``map_data._cache`` (the last few queries)."""
+    pose = np.asarray(world_pose_se2, dtype=np.float64).reshape(3)
+    ref = None if reference_world_xy is None else np.asarray(reference_world_xy, dtype=np.float64)
+    key = (pose.tobytes(), None if ref is None else (ref.shape, ref.tobytes()))
+    memo: dict[object, dict[str, object]] = map_data._cache.setdefault(_LANE_PATH_MEMO_KEY, {})
+    entry = memo.get(key)
+    if entry is None:
+        entry = {}
+        memo[key] = entry
+        while len(memo) > _LANE_PATH_MEMO_SIZE:
+            memo.pop(next(iter(memo)))
+    return entry
+
+
+def _read_only(line: Polyline) -> Polyline:
+    line.points.setflags(write=False)
+    line.cumulative_m.setflags(write=False)
+    return line
+
+
 def lane_reference_path(
     map_data: MapData, world_pose_se2: np.ndarray, *, reference_world_xy: np.ndarray | None = None
 ) -> tuple[Polyline, tuple[str, ...]] | None:
@@ -403,7 +651,29 @@ def lane_reference_path(
 
     The ego's lane: the lane whose centerline passes within half its width (+0.75 m) of the ego's footprint
     centre with a direction within 60 degrees of the ego's heading, the closest such. None if there is none.
+    The last few answers are kept in the map's cache (the polylines are read-only).
     """
+    entry = _lane_path_memo(map_data, world_pose_se2, reference_world_xy)
+    if "world" not in entry:
+        found = _lane_reference_path(map_data, world_pose_se2, reference_world_xy)
+        entry["world"] = None if found is None else (_read_only(found[0]), found[1])
+    return entry["world"]  # type: ignore[return-value]
+
+
+def lane_reference_path_in_ego_frame(
+    map_data: MapData, world_pose_se2: np.ndarray, *, reference_world_xy: np.ndarray | None = None
+) -> Polyline | None:
+    """:func:`lane_reference_path`'s polyline in the ego frame of ``world_pose_se2`` (memoised likewise)."""
+    entry = _lane_path_memo(map_data, world_pose_se2, reference_world_xy)
+    if "ego" not in entry:
+        found = lane_reference_path(map_data, world_pose_se2, reference_world_xy=reference_world_xy)
+        entry["ego"] = None if found is None else _read_only(found[0].to_frame(world_pose_se2))
+    return entry["ego"]  # type: ignore[return-value]
+
+
+def _lane_reference_path(
+    map_data: MapData, world_pose_se2: np.ndarray, reference_world_xy: np.ndarray | None
+) -> tuple[Polyline, tuple[str, ...]] | None:
     index = lane_index(map_data)
     x, y, h = (float(v) for v in np.asarray(world_pose_se2, dtype=np.float64))
     centre = np.array([x + EGO_REAR_AXLE_TO_CENTER_M * np.cos(h), y + EGO_REAR_AXLE_TO_CENTER_M * np.sin(h)])

@@ -38,7 +38,13 @@ from d3moe_logs.scoring.constants import (
 )
 from d3moe_logs.scoring.forecast import AgentForecast, ScorerMode
 from d3moe_logs.scoring.map_areas import EgoAreas, ego_areas
-from d3moe_logs.scoring.paths import Polyline, lane_reference_path, pose_path, straight_path
+from d3moe_logs.scoring.paths import (
+    Polyline,
+    lane_reference_path_in_ego_frame,
+    pose_line,
+    pose_path,
+    straight_path,
+)
 from d3moe_logs.scoring.simulate import simulate
 
 log = logging.getLogger(__name__)
@@ -69,6 +75,10 @@ class ScoreResult:
 
     def as_dicts(self) -> list[dict[str, float | None]]:
         """One dict per candidate with keys ``SCORE_KEYS``; absent subscores are None."""
+        return [self.as_dict(i) for i in range(len(self))]
+
+    def as_dict(self, i: int) -> dict[str, float | None]:
+        """Candidate ``i``'s scores, keys ``SCORE_KEYS``; absent subscores are None."""
         cols = (
             self.nc,
             self.dac,
@@ -80,35 +90,29 @@ class ScoreResult:
             self.pdms,
             self.progress_m,
         )
-        return [
-            {
-                k: (None if math.isnan(v) else float(v))
-                for k, v in zip(SCORE_KEYS, (float(c[i]) for c in cols))
-            }
-            for i in range(len(self))
-        ]
+        values = (float(c[i]) for c in cols)
+        return {k: (None if math.isnan(v) else v) for k, v in zip(SCORE_KEYS, values)}
 
 
 def _reference_path(
     map_data: MapData | None, world_pose: np.ndarray, reference_poses: np.ndarray | None
 ) -> tuple[Polyline, Polyline | None, str]:
     """Progress path, the lane centerline for LK (or None), the path's name (ego frame)."""
+    if map_data is not None and map_data.lanes:
+        ref_world = None
+        if reference_poses is not None:
+            p = np.asarray(reference_poses, dtype=np.float64).reshape(-1, 3)
+            if pose_line(p, point_offset_m=EGO_REAR_AXLE_TO_CENTER_M) is not None:  # as pose_path
+                ref_world = local_to_global_se2(world_pose, p)[:, :2]
+        lane_path = lane_reference_path_in_ego_frame(map_data, world_pose, reference_world_xy=ref_world)
+        if lane_path is not None:
+            return lane_path, lane_path, "lane"
+        log.debug("no lane under the ego; progress falls back to the reference poses")
     ref_path = (
         None
         if reference_poses is None
         else pose_path(reference_poses, point_offset_m=EGO_REAR_AXLE_TO_CENTER_M)
     )
-    if map_data is not None and map_data.lanes:
-        ref_world = None
-        if ref_path is not None:
-            assert reference_poses is not None
-            p = np.asarray(reference_poses, dtype=np.float64).reshape(-1, 3)
-            ref_world = local_to_global_se2(world_pose, p)[:, :2]
-        found = lane_reference_path(map_data, world_pose, reference_world_xy=ref_world)
-        if found is not None:
-            lane_path = found[0].to_frame(world_pose)
-            return lane_path, lane_path, "lane"
-        log.debug("no lane under the ego; progress falls back to the reference poses")
     if ref_path is not None:
         return ref_path, None, "reference_poses"
     return straight_path(), None, "straight"
@@ -193,3 +197,24 @@ def score_trajectories(
         progress_reference=path_name,
         mode=forecast.mode,
     )
+
+
+def raw_progress(
+    candidates: np.ndarray,
+    ego: EgoState,
+    *,
+    map: MapData | None = None,  # (shadows the builtin: the converters' keyword)
+    world_pose_se2: np.ndarray | None = None,
+    reference_poses: np.ndarray | None = None,
+) -> np.ndarray:
+    """(N,) the raw progress in m that :func:`score_trajectories` reports as ``progress_m`` (same arguments),
+    without the other subscores: e.g. the logged drive's progress, to pass as ``ep_normaliser_m``."""
+    cand = np.asarray(candidates, dtype=np.float64)
+    if cand.ndim == 2:
+        cand = cand[None]
+    world_pose = (
+        ego.world_pose_se2 if world_pose_se2 is None else np.asarray(world_pose_se2, dtype=np.float64)
+    )
+    map_used = map if map is not None and not map.is_empty else None
+    path, _, _ = _reference_path(map_used, world_pose, reference_poses)
+    return metrics.progress_along(simulate(cand, ego), path)

@@ -60,6 +60,8 @@ def decode_image(jpeg: bytes, image_hw: tuple[int, int]) -> np.ndarray:
             flag = reduced
             break
     img = head if flag == cv2.IMREAD_REDUCED_COLOR_8 else cv2.imdecode(buf, flag)
+    if img is None:
+        raise SourceError("image bytes are not a decodable JPEG/PNG")
     if img.shape[0] != h or img.shape[1] != w:
         img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
     return np.ascontiguousarray(img[:, :, ::-1])

@@ -51,12 +51,12 @@ def timestamp_ns(ts: Timestamp) -> int:
     return int(ts.seconds) * 1_000_000_000 + int(ts.nanos)
 
 
-def quaternion(wxyz: Sequence[float]) -> Quaternion:
+def quaternion(wxyz: Sequence[float] | np.ndarray) -> Quaternion:
     w, x, y, z = (float(v) for v in wxyz)
     return Quaternion(x=x, y=y, z=z, w=w)
 
 
-def pose(translation: Sequence[float], wxyz: Sequence[float]) -> Pose:
+def pose(translation: Sequence[float] | np.ndarray, wxyz: Sequence[float] | np.ndarray) -> Pose:
     x, y, z = (float(v) for v in translation)
     return Pose(position=Vector3(x=x, y=y, z=z), orientation=quaternion(wxyz))
 
@@ -96,7 +96,7 @@ def camera_calibration(
     frame_id: str,
     *,
     intrinsic: np.ndarray,
-    distortion: Sequence[float],
+    distortion: Sequence[float] | np.ndarray,
     width: int,
     height: int,
 ) -> CameraCalibration:

@@ -99,7 +99,7 @@ class LogReader:
         self._own = isinstance(source, (str, Path))
         if self._own:
             try:
-                self._stream: IO[bytes] = open(source, "rb")  # noqa: SIM115 - closed in close()
+                self._stream: IO[bytes] = open(Path(source), "rb")  # type: ignore[arg-type]  # noqa: SIM115
             except OSError as exc:
                 raise ContractError(f"{self.name}: cannot open ({exc.strerror})") from exc
         else:

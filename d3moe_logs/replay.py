@@ -134,13 +134,14 @@ def _score_all(
     from d3moe_logs.scoring import causal_forecast, oracle_forecast, score_trajectories
 
     ego = lk.egos[ki]
-    agents = lk.agents[ki] if lk.agents[ki] is not None else Agents.empty(lk.times_ns[ki])
+    now = lk.agents[ki]
+    agents = now if now is not None else Agents.empty(lk.times_ns[ki])
     future_idx = range(ki + 1, ki + 1 + TRAJ_STEPS)
     has_future = future_idx[-1] < len(lk.egos) and all(lk.agents[j] is not None for j in future_idx)
     world = ego.world_pose_se2
     oracle = None
     if has_future:
-        fut = [(lk.egos[j], lk.agents[j]) for j in future_idx]
+        fut = [(lk.egos[j], a) for j in future_idx if (a := lk.agents[j]) is not None]
         ref = np.stack([e.world_pose_se2 for e in lk.egos[ki + 1 : ki + 1 + TRAJ_STEPS]])
         from d3moe_logs.geometry import global_to_local_se2
 

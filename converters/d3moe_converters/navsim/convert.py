@@ -21,7 +21,7 @@ from d3moe_logs.errors import D3moeError
 from d3moe_logs.logbuild import ContractFrame, image_size, log_extent, write_frame, write_map
 from d3moe_logs.maps import MapData, load_map
 from d3moe_logs.metadata import LogMetadata
-from d3moe_logs.records import Agents
+from d3moe_logs.records import Agents, StylePool
 from d3moe_logs.writer import LogWriter
 
 log = logging.getLogger(__name__)
@@ -83,7 +83,7 @@ def convert_log(
         if not frames:
             raise D3moeError(f"{pkl_path}: the log has no frames")
         m = _load_map(log_name, maps_dir, frames)
-        pools = [None] * len(frames)
+        pools: list[StylePool | None] = [None] * len(frames)
         if style_pool:
             from d3moe_logs.styles import style_pools_for_sequence
 

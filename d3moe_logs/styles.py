@@ -749,7 +749,8 @@ def style_pools_for_sequence(
 
     A frame has a full future when the 8 keyframes after it exist and follow each other at 0.5 s (+- 0.1 s).
     The logged future and the forecasts (oracle: the next 8 keyframes' agents; causal: this frame's) are built
-    here.
+    here. The keyframes' candidates are driven in batches of 32 keyframes (:func:`_retime`); every pool is
+    the one :func:`build_style_pool` makes for its keyframe alone.
     """
     if len(ego_states) != len(agents):
         raise ValueError(f"{len(ego_states)} ego states but {len(agents)} agent frames")
@@ -776,10 +777,6 @@ def style_pools_for_sequence(
             )
         else:
             forecast = causal_forecast(agents[i])
-        if forecast.mode != mode:
-            log.warning(
-                "style pool %s: forecast built in %s mode but scorer says %s", ego.token, forecast.mode, mode
-            )
         kf = _Keyframe(
             ego.token, int(ego.timestamp_ns), ego, logged, forecast, use_map, ego.world_pose_se2, mode
         )

@@ -9,19 +9,33 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from d3moe_logs.geometry import global_to_local_se2, local_to_global_se2, wrap_angle
 from d3moe_logs.maps import Lane, MapData, Polygon
 from d3moe_logs.records import Agents, EgoState
 from d3moe_logs.scoring import (
     SCORE_KEYS,
+    AgentForecast,
     ForecastColumn,
     ScorerMode,
+    SimulatedStates,
     causal_forecast,
+    metrics,
     oracle_forecast,
+    paths,
     score_trajectories,
     simulate,
 )
-from d3moe_logs.scoring.constants import SIM_STEPS
+from d3moe_logs.scoring.constants import (
+    EGO_FRONT_LENGTH_M,
+    EGO_HALF_LENGTH_M,
+    EGO_HALF_WIDTH_M,
+    EGO_REAR_AXLE_TO_CENTER_M,
+    SIM_STEPS,
+)
+from d3moe_logs.scoring.map_areas import EgoAreas, ego_areas
 from d3moe_logs.scoring.metrics import ComfortCheck, boxes_overlap, comfort_checks
+from d3moe_logs.scoring.paths import Polyline, SegmentGrid
+from d3moe_logs.scoring.pdm import raw_progress
 from d3moe_logs.scoring.savgol import savgol_matrix
 
 T = np.arange(1, 9) * 0.5  # the 8 pose times
@@ -368,3 +382,257 @@ def test_identical_candidates_score_identically(cands: np.ndarray, copies: int) 
     r = score_trajectories(np.concatenate([repeated, cands]), ego, causal_forecast(_SCENE_AGENTS))
     rows = r.as_dicts()
     assert all(row == rows[0] for row in rows[:copies])
+
+
+# -- the fast paths agree with the plain definitions ---------------------------------------------------------
+def _random_polylines(rng: np.random.Generator, n: int) -> list[Polyline]:
+    lines = []
+    for _ in range(n):
+        m = int(rng.integers(2, 40))
+        heading = np.cumsum(rng.normal(0.0, 0.3, m)) + rng.uniform(-3.0, 3.0)
+        step = rng.uniform(0.3, 25.0)
+        pts = np.cumsum(np.stack([np.cos(heading), np.sin(heading)], axis=-1) * step, axis=0)
+        line = Polyline.from_points(np.round(pts, 1) if rng.random() < 0.3 else pts)  # rounded: exact ties
+        if line is not None:
+            lines.append(line)
+    return lines
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_segment_grid_finds_what_project_near_finds(seed: int) -> None:
+    """The grid's "within r of this polyline" equals project_near's, flat ends or not, and the segment it
+    names is a nearest one."""
+    rng = np.random.default_rng(seed)
+    lines = _random_polylines(rng, 4)
+    radii = rng.uniform(0.3, 3.0, len(lines))
+    grid = SegmentGrid(lines, radii)
+    anchors = np.concatenate([line.points for line in lines])
+    points = anchors[rng.integers(0, len(anchors), 2000)] + rng.normal(0.0, 2.5, (2000, 2))
+    for flat_ends in (False, True):
+        p_idx, line_idx, seg = grid.nearest_per_line(points, flat_ends=flat_ends)
+        for k, (line, r) in enumerate(zip(lines, radii)):
+            found, _, _ = line.project_near(points, float(r), flat_ends=flat_ends)
+            mine = np.zeros(len(points), dtype=bool)
+            mine[p_idx[line_idx == k]] = True
+            np.testing.assert_array_equal(mine, found)
+            if not flat_ends:
+                np.testing.assert_array_equal(line.near_mask(points, float(r)), found)
+            # the named segment is as near as the nearest point of the polyline
+            sel = line_idx == k
+            _, lat, _ = line.project(points[p_idx[sel]])
+            a, b = grid.a[seg[sel]], grid.a[seg[sel]] + grid.d[seg[sel]]
+            u = np.clip(np.einsum("pk,pk->p", points[p_idx[sel]] - a, b - a) / grid.len2[seg[sel]], 0, 1)
+            dist = np.linalg.norm(points[p_idx[sel]] - (a + u[:, None] * (b - a)), axis=1)
+            if not flat_ends:
+                np.testing.assert_allclose(dist, np.abs(lat), rtol=0, atol=1e-9)
+
+
+def test_project_tests_every_segment_or_the_near_ones_alike(monkeypatch: pytest.MonkeyPatch) -> None:
+    rng = np.random.default_rng(3)
+    line = _random_polylines(rng, 1)[0]
+    points = line.points[rng.integers(0, len(line.points), 50)] + rng.normal(0.0, 30.0, (50, 2))
+    dense = line.project(points)
+    monkeypatch.setattr(paths, "_DENSE_PROJECT_ELEMENTS", 0)
+    searched = line.project(points)
+    for x, y in zip(dense, searched):
+        np.testing.assert_array_equal(x, y)
+
+
+def _state_by_state_nc_ttc(
+    states: SimulatedStates, forecast: AgentForecast, areas: EgoAreas | None
+) -> tuple[np.ndarray, np.ndarray]:
+    """NC and TTC the plain way: state by state, every (candidate, agent) pair, the rules of the metrics'
+    docstrings applied hit by hit."""
+    n, a = len(states), len(forecast)
+    b, valid = forecast.boxes, forecast.valid
+    ignored = metrics.initially_overlapping(states, forecast)
+    speeds = forecast.speeds_mps
+    cos_ahead, cos_behind = math.cos(math.radians(30.0)), math.cos(math.radians(150.0))
+
+    def overlapping(cx: np.ndarray, cy: np.ndarray, h: np.ndarray, t: int) -> np.ndarray:  # (N, A)
+        bt = b[:, t]
+        hit = metrics.boxes_overlap(
+            cx[:, None], cy[:, None], h[:, None], EGO_HALF_LENGTH_M, EGO_HALF_WIDTH_M,
+            bt[None, :, 0], bt[None, :, 1], bt[None, :, 2], bt[None, :, 3] / 2.0, bt[None, :, 4] / 2.0,
+        )  # fmt: skip
+        return hit & valid[None, :, t]
+
+    def rel_cos(i: int, t: int, j: int, tb: int) -> float:
+        dx, dy = b[j, tb, 0] - states.x_m[i, t], b[j, tb, 1] - states.y_m[i, t]
+        norm = math.hypot(dx, dy)
+        h = states.heading_rad[i, t]
+        return (math.cos(h) * dx + math.sin(h) * dy) / norm if norm > 1e-9 else math.nan
+
+    def straddles(i: int, t: int) -> bool:
+        return bool(areas.multiple_lanes_at(np.array([i]), np.array([t]))[0]) if areas is not None else False
+
+    nc = np.ones(n)
+    active = np.ones((n, a), dtype=bool)
+    active[:, ignored] = False
+    centres = states.centers()
+    for t in range(states.x_m.shape[1]):
+        hits = overlapping(centres[:, t, 0], centres[:, t, 1], states.heading_rad[:, t], t) & active
+        for i, j in zip(*np.nonzero(hits & (nc > 0.0)[:, None])):
+            ego_stopped = states.speed_mps[i, t] <= 0.05
+            track_stopped = bool(forecast.is_static[j]) or speeds[j, t] <= 0.05
+            behind = rel_cos(i, t, j, t) < cos_behind
+            h = states.heading_rad[i, t]
+            fx, fy = (
+                states.x_m[i, t] + EGO_FRONT_LENGTH_M * math.cos(h),
+                states.y_m[i, t] + EGO_FRONT_LENGTH_M * math.sin(h),
+            )
+            front = bool(
+                metrics.boxes_overlap(
+                    fx, fy, h, 0.0, EGO_HALF_WIDTH_M, *b[j, t, :3], b[j, t, 3] / 2.0, b[j, t, 4] / 2.0
+                )
+            )
+            lateral = True if areas is None else bool(areas.non_drivable[i, t]) or straddles(i, t)
+            if not ego_stopped and (track_stopped or (not behind and (front or lateral))):
+                nc[i] = min(nc[i], 0.5 if forecast.is_static[j] else 0.0)
+            else:
+                active[i, j] = False
+    ttc = np.ones(n)
+    active = np.ones((n, a), dtype=bool)
+    active[:, ignored] = False
+    for t in range(states.x_m.shape[1] - 9):
+        h = states.heading_rad[:, t]
+        for k in (0, 3, 6, 9):
+            push = states.speed_mps[:, t] * k * 0.1
+            cx = states.x_m[:, t] + (EGO_REAR_AXLE_TO_CENTER_M + push) * np.cos(h)
+            cy = states.y_m[:, t] + (EGO_REAR_AXLE_TO_CENTER_M + push) * np.sin(h)
+            rows = (states.speed_mps[:, t] >= 5e-3) & (ttc > 0.0)
+            hits = overlapping(cx, cy, h, t + k) & active & rows[:, None]
+            for i, j in zip(*np.nonzero(hits)):
+                c = rel_cos(i, t, j, t + k)
+                counts = c > cos_ahead
+                if not counts and areas is not None and not c < cos_behind:
+                    special = bool(areas.non_drivable[i, t] or areas.rear_in_intersection[i, t])
+                    counts = special or straddles(i, t)
+                if counts:
+                    ttc[i] = 0.0
+                else:
+                    active[i, j] = False
+    return nc, ttc
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_collisions_and_ttc_equal_the_state_by_state_definitions(
+    seed: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The vectorised NC and TTC (all states at once, each pair's first hit) against the plain loops, on
+    random traffic around random candidates, with and without a map, in one pass and in small chunks."""
+    rng = np.random.default_rng(seed)
+    n_agents = 14
+    x = rng.uniform(-10.0, 60.0, n_agents)
+    y = rng.choice([0.0, 3.5, -3.5], n_agents) + rng.normal(0.0, 0.6, n_agents)
+    yaw = rng.choice([0.0, math.pi], n_agents) + rng.normal(0.0, 0.2, n_agents)
+    speed = rng.uniform(0.0, 12.0, n_agents) * (rng.random(n_agents) < 0.8)
+    classes = ["vehicle"] * (n_agents - 2) + ["traffic_cone", "pedestrian"]
+    ag = agents(
+        *[
+            (x[i], y[i], yaw[i], speed[i] * math.cos(yaw[i]), speed[i] * math.sin(yaw[i]), classes[i])
+            for i in range(n_agents)
+        ]
+    )
+    causal = causal_forecast(ag)
+    valid = rng.random((n_agents, SIM_STEPS)) < 0.9  # some agents come and go
+    patchy = AgentForecast.build(
+        causal.boxes, causal.velocities_mps, valid, causal.names, causal.track_ids, ScorerMode.ORACLE
+    )
+    cands = []
+    for _ in range(40):
+        accel, to_y = rng.uniform(-4.0, 2.0), rng.choice([0.0, 3.5, -3.5, 1.7])
+        s = np.maximum.accumulate(np.maximum(8.0 * T + 0.5 * accel * T**2, 0.0))
+        u = np.clip(T / 3.0, 0.0, 1.0)
+        cands.append(np.stack([s, to_y * (10 * u**3 - 15 * u**4 + 6 * u**5), np.zeros(8)], axis=-1))
+    states = simulate(np.stack(cands), ego_state(8.0))
+    road = two_lane_road(oncoming=True)
+    for forecast in (causal, patchy):
+        for areas in (None, ego_areas(states, road, np.zeros(3))):
+            ignored = metrics.initially_overlapping(states, forecast)
+            want_nc, want_ttc = _state_by_state_nc_ttc(states, forecast, areas)
+            for budget in (metrics._PAIR_BUDGET, 500):
+                monkeypatch.setattr(metrics, "_PAIR_BUDGET", budget)
+                nc, _ = metrics.no_at_fault_collision(states, forecast, areas, ignored)
+                np.testing.assert_array_equal(nc, want_nc)
+                np.testing.assert_array_equal(
+                    metrics.time_to_collision(states, forecast, areas, ignored), want_ttc
+                )
+            assert (want_nc < 1.0).any() and (want_ttc < 1.0).any()  # the scene does collide
+
+
+def _per_track_oracle(
+    agents_now: Agents, ego_now: EgoState, future: list[tuple[EgoState, Agents]]
+) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Each track's sightings moved into the current frame and np.interp-ed one track at a time."""
+    frames = [(0.0, ego_now.world_pose_se2, agents_now)]
+    frames += [((e.timestamp_ns - ego_now.timestamp_ns) * 1e-9, e.world_pose_se2, a) for e, a in future]
+    samples: dict[str, list[list[float]]] = {}
+    for k, (time_s, pose, ag) in enumerate(frames):
+        local = np.stack([ag.boxes[:, 0], ag.boxes[:, 1], ag.boxes[:, 6]], axis=-1)
+        now = global_to_local_se2(ego_now.world_pose_se2, local_to_global_se2(pose, local))
+        dyaw = float(pose[2] - ego_now.world_pose_se2[2])
+        c, s = np.cos(dyaw), np.sin(dyaw)
+        v = np.nan_to_num(ag.velocities_mps[:, :2])
+        seen: set[str] = set()
+        for i, tid in enumerate(ag.track_ids):
+            tid = tid or f"untracked{k}:{i}"
+            if tid not in seen:
+                seen.add(tid)
+                vx, vy = c * v[i, 0] - s * v[i, 1], s * v[i, 0] + c * v[i, 1]
+                samples.setdefault(tid, []).append([time_s, *now[i], vx, vy])
+    t = np.arange(SIM_STEPS) * 0.1
+    out = {}
+    for tid, rows in samples.items():
+        arr = np.array(rows)
+        arr = arr[np.argsort(arr[:, 0], kind="stable")]
+        cols = [np.interp(t, arr[:, 0], arr[:, c]) for c in (1, 2)]
+        cols.append(wrap_angle(np.interp(t, arr[:, 0], np.unwrap(arr[:, 3]))))
+        cols += [np.interp(t, arr[:, 0], arr[:, c]) for c in (4, 5)]
+        valid = (t >= arr[0, 0] - 1e-6) & (t <= arr[-1, 0] + 1e-6)
+        out[tid] = (np.stack(cols, axis=-1), valid)
+    return out
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_oracle_forecast_equals_interpolating_track_by_track(seed: int) -> None:
+    """Tracks that appear, vanish, come back, turn through +-pi, share ids within a frame or have none."""
+    rng = np.random.default_rng(seed)
+    ids = [f"t{i}" for i in range(12)]
+    frames = []
+    for k in range(9):
+        ego_k = ego_state(5.0, x=5.0 * 0.5 * k, y=0.3 * k, heading=0.1 * k, t_s=0.5 * k)
+        seen = [tid for tid in ids if rng.random() < 0.7] + ["", ""]
+        if seen[:1] and rng.random() < 0.3:
+            seen.append(seen[0])  # a duplicate id: the first box counts
+        n = len(seen)
+        boxes = np.column_stack(
+            [
+                rng.uniform(-40, 40, n),
+                rng.uniform(-20, 20, n),
+                np.zeros(n),
+                np.full(n, 4.5),
+                np.full(n, 1.9),
+                np.full(n, 1.6),
+                rng.uniform(-math.pi, math.pi, n),
+            ]
+        )
+        vel = np.column_stack([rng.normal(0, 5, n), rng.normal(0, 5, n), np.zeros(n)])
+        frames.append((ego_k, Agents(ego_k.timestamp_ns, boxes, ("vehicle",) * n, vel, tuple(seen))))
+    f = oracle_forecast(frames[0][1], frames[0][0], frames[1:])
+    want = _per_track_oracle(frames[0][1], frames[0][0], frames[1:])  # in order of first sighting
+    assert list(f.track_ids) == [("" if tid.startswith("untracked") else tid) for tid in want]
+    for i, (values, valid) in enumerate(want.values()):
+        np.testing.assert_array_equal(
+            np.concatenate([f.boxes[i, :, :3], f.velocities_mps[i]], axis=-1), values
+        )
+        np.testing.assert_array_equal(f.valid[i], valid)
+
+
+def test_raw_progress_is_the_progress_the_scorer_reports() -> None:
+    ego = ego_state(10.0)
+    cands = np.stack([constant_speed(10.0), constant_speed(6.0, y=0.5), lane_change(3.5)])
+    for road in (None, two_lane_road()):
+        r = score_trajectories(cands, ego, causal_forecast(_SCENE_AGENTS), map=road, reference_poses=cands[0])
+        p = raw_progress(cands, ego, map=road, reference_poses=cands[0])
+        np.testing.assert_array_equal(p, r.progress_m)

@@ -8,12 +8,13 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 
+from d3moe_logs import styles
 from d3moe_logs.contract import Style
-from d3moe_logs.geometry import yaw_to_quat_wxyz
+from d3moe_logs.geometry import global_to_local_se2, yaw_to_quat_wxyz
 from d3moe_logs.kinematics import FEATURE_NAMES
 from d3moe_logs.maps import Lane, MapData, Polygon
 from d3moe_logs.records import Agents, EgoState, StylePool
-from d3moe_logs.scoring import ScorerMode, causal_forecast, score_trajectories
+from d3moe_logs.scoring import ScorerMode, causal_forecast, oracle_forecast, score_trajectories
 from d3moe_logs.styles import build_style_pool, style_pools_for_sequence
 
 Pose = tuple[float, float, float]
@@ -206,3 +207,50 @@ def test_causal_mode_is_recorded_and_inputs_are_checked() -> None:
             forecast=causal_forecast(agents[0]),
             scorer=ScorerMode.CAUSAL,
         )
+
+
+def test_a_sequence_gives_each_keyframe_the_pool_it_gets_alone(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The sequence drives many keyframes' candidates together (in chunks); every pool must be exactly the
+    one build_style_pool makes for that keyframe alone."""
+
+    def traffic(t: float, ego: Pose) -> Agents:  # a slower lead and a parked car, given in the ego frame
+        return Agents(
+            int(round(t * 1e9)),
+            np.array(
+                [
+                    [30.0 + 6.0 * t - ego[0], 0.2, 0.0, 4.6, 1.9, 1.6, 0.0],
+                    [70.0 - ego[0], 2.5, 0.0, 4.6, 1.9, 1.6, 0.0],
+                ]
+            ),
+            ("vehicle", "vehicle"),
+            np.array([[6.0, 0.0, 0.0], [0.0, 0.0, 0.0]]),
+            ("lead", "parked"),
+        )
+
+    def drift(t: float) -> Pose:
+        u = min(t / 2.0, 1.0)
+        return (10.0 * t, 1.2 * (10 * u**3 - 15 * u**4 + 6 * u**5), 0.0)
+
+    monkeypatch.setattr(styles, "_RETIME_CHUNK", 3)
+    for pose_at, road in ((drift, _road(half_width=1.9)), (straight(), _road(end_x=60.0, lanes=False))):
+        egos, agents = sequence(pose_at, n=14, agents_at=traffic)
+        pools = style_pools_for_sequence(egos, agents, map=road)
+        assert sum(p is not None for p in pools) == 6  # two chunks of 3
+        for i, pool in enumerate(pools):
+            if pool is None:
+                continue
+            future = list(zip(egos[i + 1 : i + 9], agents[i + 1 : i + 9]))
+            logged = global_to_local_se2(
+                egos[i].world_pose_se2, np.stack([e.world_pose_se2 for e, _ in future])
+            )
+            alone = build_style_pool(
+                token=egos[i].token,
+                timestamp_ns=egos[i].timestamp_ns,
+                ego=egos[i],
+                logged_future=logged,
+                forecast=oracle_forecast(agents[i], egos[i], future),
+                map=road,
+            )
+            for got, want in zip(pool.trajectories, alone.trajectories):
+                assert (got.rule, got.params, got.scores) == (want.rule, want.params, want.scores)
+                np.testing.assert_array_equal(got.poses, want.poses)

@@ -321,7 +321,7 @@ class Polyline:
         if len(segs) == 0:
             return found.reshape(pts.shape[:-1])
         first, last = int(segs[0]), int(segs[-1])
-        if first == 0 and last == len(self.points) - 2 or flat_ends:
+        if flat_ends or (first == 0 and last == len(self.points) - 2):
             grids = _GRIDS.setdefault(self, {})
             grid = grids.get(float(radius_m))
             if grid is None:

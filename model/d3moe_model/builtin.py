@@ -24,5 +24,7 @@ def resolve_checkpoint(spec: str | Path) -> Path:
         return BUILTIN_DIR
     p = Path(spec)
     if not p.is_dir():
-        raise CheckpointError(f"{p}: no such checkpoint folder (expected the best/ or last/ folder written by train)")
+        raise CheckpointError(
+            f"{p}: no such checkpoint folder (expected the best/ or last/ folder written by train)"
+        )
     return p

@@ -1,7 +1,7 @@
 """``TorchPlanner``: the trained network behind ``d3moe_logs.planner_api.Planner``.
 
-    planner = TorchPlanner.from_checkpoint("runs/tiny/best", device="cpu")
-    out = planner.plan(batch, steps=2, seed=0)          # PlannerOutput, (B, 3, 8, 3) poses
+planner = TorchPlanner.from_checkpoint("runs/tiny/best", device="cpu")
+out = planner.plan(batch, steps=2, seed=0)          # PlannerOutput, (B, 3, 8, 3) poses
 """
 
 from __future__ import annotations
@@ -62,7 +62,9 @@ class TorchPlanner:
                 raise ConfigError(f"planner needs camera {cam}; the batch has {sorted(batch.images)}")
             img = np.asarray(batch.images[cam])
             if img.shape != (b, h, w, 3) or img.dtype != np.uint8:
-                raise ConfigError(f"camera {cam}: expected ({b}, {h}, {w}, 3) uint8, got {img.shape} {img.dtype}")
+                raise ConfigError(
+                    f"camera {cam}: expected ({b}, {h}, {w}, 3) uint8, got {img.shape} {img.dtype}"
+                )
             stack.append(torch.from_numpy(np.ascontiguousarray(img)))
         images = torch.stack(stack, dim=1).to(self.device)  # (B, ncam, H, W, 3)
         if batch.ego_history.shape != (b, 4, EGO_HISTORY_DIM) or batch.command.shape != (b, 4):

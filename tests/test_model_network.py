@@ -1,0 +1,281 @@
+"""The D3-MoE network: preset shapes and sizes, identity-at-init blocks, dense == grouped dispatch."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from d3moe_logs.errors import ConfigError  # noqa: E402
+from d3moe_model.backbone import FPN, VoVNet  # noqa: E402
+from d3moe_model.config import PRESETS, ModelConfig, get_preset  # noqa: E402
+from d3moe_model.diffusion import GaussianDiffusion  # noqa: E402
+from d3moe_model.experts import DiTBlock  # noqa: E402
+from d3moe_model.inference import generate  # noqa: E402
+from d3moe_model.network import D3MoE  # noqa: E402
+from d3moe_model.testing import random_inputs, random_model  # noqa: E402
+
+
+@pytest.fixture(autouse=True)
+def _one_cpu_thread() -> Iterator[None]:
+    """These tensors are small: one thread is faster, and immune to OpenMP stalls on a loaded machine."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
+
+
+def count(module: torch.nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
+
+
+def test_tiny_forward_shapes_at_every_stage() -> None:
+    cfg = get_preset("tiny")
+    model = random_model(cfg)
+    images, ego, cmd = random_inputs(cfg, 2)
+    d = cfg.d_model
+    with torch.no_grad():
+        x = model.prepare_images(images)
+        assert x.shape == (2, 3, 128, 256)
+        c3, c4, c5 = model.backbone(x)
+        assert c3.shape == (2, cfg.stage_out_channels[1], 16, 32)
+        assert c4.shape == (2, cfg.stage_out_channels[2], 8, 16)
+        assert c5.shape == (2, cfg.stage_out_channels[3], 4, 8)
+        pyramid = model.fpn([c3, c4, c5])
+        assert {lv: tuple(t.shape) for lv, t in pyramid.items()} == {
+            4: (2, d, 8, 16),
+            5: (2, d, 4, 8),
+            6: (2, d, 2, 4),
+        }
+        scene = model.encode_scene(images)
+        assert scene.tokens.shape == (2, 8 * 16 + 4 * 8 + 2 * 4, d)  # P4 + P5 + P6
+        assert scene.router_tokens.shape == (2, 4 * 8 + 2 * 4, d)  # P5 + P6
+        assert scene.global_vec.shape == (2, d)
+        state = model.encode_state(scene, ego, cmd)
+        assert state.cond_tokens.shape == (6, 2, d)
+        assert state.lateral_logits.shape == (6, 5)
+        assert state.longitudinal_logits.shape == (6, 3)
+        assert state.scene_of_row.tolist() == [0, 0, 0, 1, 1, 1]
+        x_t = torch.randn(6, 8, 3)
+        t = torch.full((6,), 500)
+        lat = torch.tensor([0, 1, 2, 3, 4, 0])
+        lon = torch.tensor([0, 1, 2, 0, 1, 2])
+        out = model.denoise(x_t, t, state, model.memory(scene), lat, lon)
+        assert out.x0.shape == (6, 8, 3)
+        assert [p.shape for p in out.lateral_preds] == [(6, 8, 2)] * 2  # two blocks, both supervised
+        assert [p.shape for p in out.longitudinal_preds] == [(6, 8, 1)] * 2
+        g = generate(model, GaussianDiffusion.from_config(cfg), images, ego, cmd, steps=2)
+    assert g.poses.shape == (2, 3, 8, 3)
+    assert g.lateral_probs.shape == (2, 3, 5) and g.longitudinal_probs.shape == (2, 3, 3)
+    assert torch.allclose(g.lateral_probs.sum(-1), torch.ones(2, 3))
+    assert g.lateral_expert.shape == (2, 3) and g.lateral_expert.dtype == torch.int64
+    assert torch.isfinite(g.poses).all()
+    # Distinct styles give distinct trajectories even from the shared noise.
+    assert not torch.allclose(g.poses[:, 0], g.poses[:, 2])
+
+
+def test_stitched_camera_mode_concatenates_left_to_right() -> None:
+    cfg = get_preset("tiny", camera_mode="stitched", image_hw=(64, 96))
+    assert cfg.cameras == ("CAM_L0", "CAM_F0", "CAM_R0") and cfg.input_hw == (64, 288)
+    model = D3MoE(cfg)
+    images = torch.zeros(1, 3, 64, 96, 3, dtype=torch.uint8)
+    images[:, 0] = 10
+    images[:, 1] = 20
+    images[:, 2] = 30
+    x = model.prepare_images(images)
+    assert x.shape == (1, 3, 64, 288)
+    raw = (x * model.image_std + model.image_mean) * 255.0
+    assert torch.allclose(raw[0, :, :, :96], torch.full_like(raw[0, :, :, :96], 10.0), atol=1e-3)
+    assert torch.allclose(raw[0, :, :, 96:192], torch.full_like(raw[0, :, :, :96], 20.0), atol=1e-3)
+    assert torch.allclose(raw[0, :, :, 192:], torch.full_like(raw[0, :, :, :96], 30.0), atol=1e-3)
+    scene = model.encode_scene(images)
+    assert scene.tokens.shape[1] == 4 * 18 + 2 * 9 + 1 * 5  # P4 + P5 + P6 of a 64x288 input
+
+
+def on_meta(cfg: ModelConfig) -> D3MoE:
+    """The network without allocating its weights (shapes and counts only)."""
+    with torch.device("meta"):
+        return D3MoE(cfg)
+
+
+def test_preset_parameter_counts() -> None:
+    tiny, small, paper = (on_meta(PRESETS[n]).parameter_counts() for n in ("tiny", "small", "paper"))
+    # tiny: the built-in checkpoint must stay under 10 MB of float32.
+    assert tiny["total"] < 2_500_000
+    assert tiny["total"] < small["total"] < paper["total"]
+    for c in (tiny, small, paper):
+        assert c["active_per_row"] < c["total"]
+        assert (
+            c["backbone_fpn"] + c["encoders_router"] + c["lateral_experts"] + c["longitudinal_experts"]
+            == c["total"]
+        )
+    # The paper preset's backbone is VoVNet-99-eSE sized: ~62 M parameters.
+    with torch.device("meta"):
+        paper_backbone = VoVNet(PRESETS["paper"])
+        paper_fpn = FPN(paper_backbone.out_channels, 256, min_level=4)
+    assert 61_500_000 < count(paper_backbone) < 63_000_000
+    assert count(paper_fpn) < 3_000_000
+
+
+@pytest.mark.parametrize("name", ["small", "paper"])
+def test_larger_presets_construct_with_expected_structure(name: str) -> None:
+    cfg = PRESETS[name]
+    model = on_meta(cfg)
+    assert len(model.lateral_experts) == 5 and len(model.longitudinal_experts) == 3
+    assert len(model.lateral_experts[0].blocks) == cfg.expert_blocks == 3
+    assert model.lateral_experts[0].head_blocks == (0, 1, 2)
+    assert cfg.cameras == ("CAM_L0", "CAM_F0", "CAM_R0")
+
+
+def test_small_preset_forward_shapes() -> None:
+    cfg = PRESETS["small"]
+    model = random_model(cfg)
+    images, ego, cmd = random_inputs(cfg, 1)
+    with torch.no_grad():
+        g = generate(model, GaussianDiffusion.from_config(cfg), images, ego, cmd, steps=1)
+    assert g.poses.shape == (1, 3, 8, 3) and torch.isfinite(g.poses).all()
+
+
+def test_paper_preset_forward_shapes() -> None:
+    """A full forward of the 119 M-parameter preset: ~5 s on one loaded CPU core."""
+    cfg = PRESETS["paper"]
+    model = D3MoE(cfg).eval()
+    images, ego, cmd = random_inputs(cfg, 1)
+    with torch.no_grad():
+        g = generate(model, GaussianDiffusion.from_config(cfg), images, ego, cmd, steps=2)
+    assert g.poses.shape == (1, 3, 8, 3) and torch.isfinite(g.poses).all()
+
+
+def test_block_loss_weights_align_to_the_last_blocks() -> None:
+    assert get_preset("tiny", expert_blocks=1).block_loss_weights() == (1.0,)
+    assert get_preset("tiny", expert_blocks=2).block_loss_weights() == (0.65, 1.0)
+    assert get_preset("tiny", expert_blocks=3).block_loss_weights() == (0.3, 0.65, 1.0)
+    assert get_preset("tiny", expert_blocks=4).block_loss_weights() == (0.0, 0.3, 0.65, 1.0)
+    model = D3MoE(get_preset("tiny", expert_blocks=4))
+    assert model.longitudinal_experts[0].head_blocks == (1, 2, 3)
+
+
+@pytest.mark.parametrize("lateral_fusion", [False, True])
+def test_dit_block_is_the_identity_at_init(lateral_fusion: bool) -> None:
+    torch.manual_seed(0)
+    block = DiTBlock(48, 4, 96, lateral_fusion=lateral_fusion)
+    x = torch.randn(5, 8, 48)
+    c = torch.randn(5, 96)
+    kv = block.visual_attn.project_kv(torch.randn(5, 20, 48))
+    cond = torch.randn(5, 2, 48)
+    lat = torch.randn(5, 8, 48) if lateral_fusion else None
+    assert torch.equal(block(x, c, kv, cond, lat), x)
+    # ... and stops being one once the modulation layer has weights.
+    with torch.no_grad():
+        block.adaln[-1].weight.normal_()
+    assert not torch.allclose(block(x, c, kv, cond, lat), x)
+
+
+def test_fresh_model_blocks_are_identities_so_the_condition_has_no_effect_yet() -> None:
+    torch.manual_seed(0)
+    cfg = get_preset("tiny")
+    model = D3MoE(cfg).eval()
+    x_t = torch.randn(6, 8, 3)
+    t = torch.full((6,), 999)
+    outs = []
+    with torch.no_grad():
+        for seed in (0, 1):
+            images, ego, cmd = random_inputs(cfg, 2, seed=seed)
+            scene = model.encode_scene(images)
+            state = model.encode_state(scene, ego, cmd)
+            idx = torch.tensor([0, 1, 2, 3, 4, 0])
+            outs.append(model.denoise(x_t, t, state, model.memory(scene), idx, idx % 3).x0)
+            expert = model.lateral_experts[2]
+            kv = expert.visual_kv(scene.tokens.repeat_interleave(3, 0))
+            _, hidden = expert(x_t, torch.randn(6, 2 * cfg.d_model), kv, state.cond_tokens)
+            embedded = expert.in_proj(x_t) + expert.pos
+            assert all(torch.equal(h, embedded) for h in hidden)
+    # Every block passes its input through, so other images/histories/styles change nothing at init.
+    assert torch.equal(outs[0], outs[1])
+
+
+def _mixed_indices(r: int) -> tuple[torch.Tensor, torch.Tensor]:
+    return torch.arange(r) % 5, (torch.arange(r) * 2 + 1) % 3
+
+
+def test_dense_and_grouped_dispatch_agree() -> None:
+    cfg = get_preset("tiny")
+    model = random_model(cfg, seed=3)
+    images, ego, cmd = random_inputs(cfg, 3, seed=1)
+    with torch.no_grad():
+        scene = model.encode_scene(images)
+        state = model.encode_state(scene, ego, cmd)
+        x_t = torch.randn(9, 8, 3)
+        t = torch.arange(9) * 100
+        lat, lon = _mixed_indices(9)
+        dense = model.denoise(x_t, t, state, model.memory(scene), lat, lon, dispatch="dense")
+        grouped = model.denoise(x_t, t, state, model.memory(scene), lat, lon, dispatch="grouped")
+        assert torch.allclose(dense.x0, grouped.x0, atol=1e-5, rtol=1e-5)
+        for a, b in zip(
+            dense.lateral_preds + dense.longitudinal_preds, grouped.lateral_preds + grouped.longitudinal_preds
+        ):
+            assert torch.allclose(a, b, atol=1e-5, rtol=1e-5)
+        # Each row really got its own expert: a single expert differs from the mix.
+        one = model.denoise(
+            x_t, t, state, model.memory(scene), torch.zeros_like(lat), lon, dispatch="grouped"
+        )
+        assert not torch.allclose(one.x0[1:5], grouped.x0[1:5])
+        diffusion = GaussianDiffusion.from_config(cfg)
+        g_dense = generate(
+            model, diffusion, images, ego, cmd, generator=torch.Generator().manual_seed(0), dispatch="dense"
+        )
+        g_grouped = generate(model, diffusion, images, ego, cmd, generator=torch.Generator().manual_seed(0))
+    assert torch.allclose(g_dense.poses, g_grouped.poses, atol=1e-4)
+    assert torch.equal(g_dense.lateral_expert, g_grouped.lateral_expert)
+
+
+def test_grouped_dispatch_gradients_reach_only_the_chosen_experts() -> None:
+    cfg = get_preset("tiny")
+    model = random_model(cfg)
+    model.train()
+    images, ego, cmd = random_inputs(cfg, 1)
+    scene = model.encode_scene(images)
+    state = model.encode_state(scene, ego, cmd)
+    lat = torch.tensor([1, 1, 3])
+    lon = torch.tensor([2, 2, 2])
+    out = model.denoise(torch.randn(3, 8, 3), torch.full((3,), 10), state, model.memory(scene), lat, lon)
+    out.x0.square().sum().backward()
+    used = {i for i, e in enumerate(model.lateral_experts) if e.in_proj.weight.grad is not None}
+    assert used == {1, 3}
+    assert model.longitudinal_experts[2].in_proj.weight.grad is not None
+    assert model.longitudinal_experts[0].in_proj.weight.grad is None
+    assert model.backbone.stem[0][0].weight.grad is not None
+
+
+def test_force_experts_overrides_the_router() -> None:
+    cfg = get_preset("tiny")
+    model = random_model(cfg)
+    images, ego, cmd = random_inputs(cfg, 2)
+    diffusion = GaussianDiffusion.from_config(cfg)
+    with torch.no_grad():
+        g = generate(model, diffusion, images, ego, cmd, force_experts=(4, 0))
+        free = generate(model, diffusion, images, ego, cmd)
+    assert (g.lateral_expert == 4).all() and (g.longitudinal_expert == 0).all()
+    assert torch.allclose(g.lateral_probs, free.lateral_probs)  # the router still reports its opinion
+    with pytest.raises(ConfigError):
+        generate(model, diffusion, images, ego, cmd, force_experts=(5, 0))
+
+
+def test_config_validation_and_json_round_trip() -> None:
+    for cfg in PRESETS.values():
+        assert ModelConfig.from_dict(cfg.to_dict()) == cfg
+    with pytest.raises(ConfigError, match="camera_mode"):
+        get_preset("tiny", camera_mode="fisheye")
+    with pytest.raises(ConfigError, match="multiples of 32"):
+        get_preset("tiny", image_hw=(100, 256))
+    with pytest.raises(ConfigError, match="n_heads"):
+        get_preset("tiny", n_heads=5)
+    with pytest.raises(ConfigError, match="router_levels"):
+        get_preset("tiny", router_levels=(3, 6))
+    with pytest.raises(ConfigError, match="unknown preset"):
+        get_preset("huge")
+    with pytest.raises(ConfigError, match="unknown fields"):
+        ModelConfig.from_dict({**PRESETS["tiny"].to_dict(), "depth": 3})

@@ -1,0 +1,139 @@
+"""Training: the tiny preset overfits synthetic keyframes; resume is exact; DDP runs on gloo."""
+
+from __future__ import annotations
+
+import os
+import socket
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from safetensors.torch import load_file  # noqa: E402
+
+from d3moe_logs.errors import CheckpointError  # noqa: E402
+from d3moe_model.checkpoint import WEIGHTS_FILE, load_checkpoint  # noqa: E402
+from d3moe_model.config import get_preset  # noqa: E402
+from d3moe_model.data import RepeatedSource  # noqa: E402
+from d3moe_model.synthetic import SyntheticKeyframeSource  # noqa: E402
+from d3moe_model.train import EpochReport, TrainProgress, train  # noqa: E402
+
+
+@pytest.fixture(autouse=True)
+def _one_cpu_thread() -> Iterator[None]:
+    """These tensors are small: one thread is faster, and immune to OpenMP stalls on a loaded machine."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
+
+
+# The learning test runs at 32x64 pixels: resolution only scales the backbone's cost, and the targets
+# follow from the ego history as much as from the drawn road.
+HW = (32, 64)
+
+
+def test_tiny_preset_overfits_sixteen_keyframes(tmp_path: Path) -> None:
+    cfg = get_preset("tiny", image_hw=HW)
+    keyframes = SyntheticKeyframeSource(16, image_hw=HW, seed=1)
+    steps: list[TrainProgress] = []
+    report = train(
+        RepeatedSource(keyframes, 8),  # 8 steps of 16 per epoch
+        keyframes,
+        preset=cfg,
+        out_dir=tmp_path,
+        epochs=24,
+        batch_size=16,
+        lr=6e-3,
+        seed=0,
+        progress=steps.append,
+    )
+    assert len(steps) == 192 and steps[-1].step == 8
+    normal_ade = [e.val.ade_m["normal"] for e in report.epochs if e.val is not None]
+    assert len(normal_ade) == 24
+    assert min(normal_ade) < 0.5, normal_ade  # 2 DDIM steps, metres
+    assert normal_ade[-1] < 0.2 * normal_ade[0]
+    final = report.epochs[-1].val
+    assert final is not None
+    assert report.epochs[-1].train_loss["total"] < 0.2 * report.epochs[0].train_loss["total"]
+    assert final.router_agreement["longitudinal"] > 0.9 and final.router_agreement["lateral"] > 0.9
+    assert report.best_epoch is not None and report.best_dir is not None
+    best, header = load_checkpoint(report.best_dir)
+    assert header.training["epoch"] == report.best_epoch
+    assert header.routing is not None
+
+
+def test_resume_reproduces_an_uninterrupted_run(tmp_path: Path) -> None:
+    cfg = get_preset("tiny", image_hw=HW)
+    src = SyntheticKeyframeSource(4, image_hw=HW, seed=2, invalid_fraction=0.3)
+    common = dict(preset=cfg, batch_size=2, lr=1e-3, seed=3)
+    straight = train(src, src, out_dir=tmp_path / "a", epochs=3, **common)  # type: ignore[arg-type]
+
+    class Interrupted(Exception):
+        pass
+
+    def stop_after_two(report: EpochReport) -> None:
+        if report.epoch == 2:
+            raise Interrupted
+
+    with pytest.raises(Interrupted):  # a run of 3 epochs that dies after saving its second
+        train(src, src, out_dir=tmp_path / "b", epochs=3, on_validation=stop_after_two, **common)  # type: ignore[arg-type]
+    resumed = train(src, src, out_dir=tmp_path / "b", epochs=3, resume=True, **common)  # type: ignore[arg-type]
+    assert [e.epoch for e in resumed.epochs] == [1, 2, 3]
+    a = load_file(str(tmp_path / "a" / "last" / WEIGHTS_FILE))
+    b = load_file(str(tmp_path / "b" / "last" / WEIGHTS_FILE))
+    assert a.keys() == b.keys()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert resumed.epochs[-1].train_loss == straight.epochs[-1].train_loss
+    with pytest.raises(CheckpointError, match="cannot resume"):
+        train(
+            src,
+            None,
+            out_dir=tmp_path / "b",
+            epochs=4,
+            resume=True,
+            **{**common, "preset": get_preset("tiny")},
+        )  # type: ignore[arg-type]
+    with pytest.raises(CheckpointError, match="not a checkpoint"):
+        train(src, None, out_dir=tmp_path / "c", epochs=1, resume=True, **common)  # type: ignore[arg-type]
+
+
+def test_router_top1_expert_selection_trains(tmp_path: Path) -> None:
+    cfg = get_preset("tiny", image_hw=HW)
+    src = SyntheticKeyframeSource(4, image_hw=HW, seed=4)
+    report = train(src, None, preset=cfg, out_dir=tmp_path, epochs=1, batch_size=4, expert_selection="router")
+    assert report.best_dir is None and report.epochs[0].val is None
+    assert (tmp_path / "last" / WEIGHTS_FILE).is_file()
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _ddp_worker(rank: int, world: int, port: int, out_dir: str) -> None:
+    os.environ.update(
+        {
+            "WORLD_SIZE": str(world),
+            "RANK": str(rank),
+            "LOCAL_RANK": str(rank),
+            "MASTER_ADDR": "127.0.0.1",
+            "MASTER_PORT": str(port),
+        }
+    )
+    torch.set_num_threads(1)
+    src = SyntheticKeyframeSource(4, image_hw=HW, seed=5)
+    report = train(src, src, preset=get_preset("tiny", image_hw=HW), out_dir=out_dir, epochs=1, batch_size=2)
+    assert report.world_size == world
+
+
+@pytest.mark.slow
+def test_distributed_training_on_gloo(tmp_path: Path) -> None:
+    import torch.multiprocessing as mp
+
+    mp.spawn(_ddp_worker, args=(2, _free_port(), str(tmp_path)), nprocs=2, join=True)
+    model, header = load_checkpoint(tmp_path / "last")
+    assert header.training["world_size"] == 2

@@ -21,7 +21,7 @@ def main() -> None:
     rep = write_navsim_world(out / "world", SynthConfig(logs=1, frames=24, seed=11, cameras=("CAM_F0",), image_size=(512, 288)))
     log = out / "log.mcap"
     convert_log(NavsimSource(out / "world", "synth"), rep.log_names[0], log)
-    config = get_preset("tiny")
+    config = get_preset("tiny", image_hw=(64, 128))  # as the built-in checkpoint: quick on a CPU
     index = KeyframeIndex.build([log], cameras=config.cameras)
     source = McapKeyframeSource(index, cameras=config.cameras, image_hw=config.image_hw)
     report = train(source, None, preset=config, out_dir=out / "run", epochs=1, batch_size=8, lr=1e-3)

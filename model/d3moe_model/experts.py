@@ -71,18 +71,17 @@ class DiTBlock(nn.Module):
 
 
 class OutputHead(nn.Module):
-    """LayerNorm and a linear map to the expert's components.
+    """LayerNorm and a zero-initialised linear map to the expert's components (DiT's final layer).
 
-    Unlike DiT's final layer it is not zero-initialised (weights ~ N(0, 0.02^2)): with the AdaLN gates at
-    zero too, the condition could reach the output only through a product of two zero-initialised factors
-    and would start learning at second order; a small random head lets the gates learn from the first step.
+    A fresh expert therefore predicts x0 = 0, the training set's mean increments. (With Adam this costs one
+    step: the head's first update is full-sized, and the gates learn from the second.)
     """
 
     def __init__(self, d_model: int, out_dim: int) -> None:
         super().__init__()
         self.norm = nn.LayerNorm(d_model)
         self.linear = nn.Linear(d_model, out_dim)
-        nn.init.normal_(self.linear.weight, std=0.02)
+        nn.init.zeros_(self.linear.weight)
         nn.init.zeros_(self.linear.bias)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:

@@ -46,7 +46,7 @@ def test_tiny_preset_overfits_sixteen_keyframes(tmp_path: Path) -> None:
         out_dir=tmp_path,
         epochs=24,
         batch_size=16,
-        lr=6e-3,
+        lr=8e-3,
         seed=0,
         progress=steps.append,
     )

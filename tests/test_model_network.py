@@ -138,8 +138,9 @@ def test_small_preset_forward_shapes() -> None:
     assert g.poses.shape == (1, 3, 8, 3) and torch.isfinite(g.poses).all()
 
 
+@pytest.mark.slow
 def test_paper_preset_forward_shapes() -> None:
-    """A full forward of the 119 M-parameter preset: ~5 s on one loaded CPU core."""
+    """A full forward of the 119 M-parameter preset: 5 s on one CPU core, 12 s on a busy one (hence slow)."""
     cfg = PRESETS["paper"]
     model = D3MoE(cfg).eval()
     images, ego, cmd = random_inputs(cfg, 1)

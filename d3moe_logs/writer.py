@@ -17,6 +17,7 @@ from google.protobuf.message import Message as ProtoMessage
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 
+from d3moe_logs.atomic import default_file_mode
 from d3moe_logs.contract import METADATA_NAME
 from d3moe_logs.metadata import LogMetadata
 from d3moe_logs.records import encode
@@ -88,9 +89,7 @@ class LogWriter:
             self._stream.flush()
             os.fsync(self._stream.fileno())
             # mkstemp makes the file 0600; give it the mode an ordinary open() would (0666 less the umask).
-            umask = os.umask(0)
-            os.umask(umask)
-            os.fchmod(self._stream.fileno(), 0o666 & ~umask)
+            os.fchmod(self._stream.fileno(), default_file_mode())
             self._stream.close()
             os.replace(self._tmp_path, Path(self._target))  # type: ignore[arg-type]
             self._tmp_path = None

@@ -10,12 +10,11 @@ is aggressive.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from d3moe_logs.atomic import atomic_write_bytes
 from d3moe_logs.contract import EGO_FRAME, STYLE_COLORS_RGB, STYLES, Topic
 
 MARKER_TOPICS = (
@@ -162,14 +161,5 @@ def foxglove_layout(cameras: Sequence[str]) -> dict[str, Any]:
 def write_foxglove_layout(path_json: str | Path, cameras: Sequence[str]) -> Path:
     """Write :func:`foxglove_layout` as JSON (temp file, then rename); returns the path written."""
     target = Path(path_json)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    text = json.dumps(foxglove_layout(cameras), indent=2) + "\n"
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".partial", dir=target.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, target)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write_bytes(target, (json.dumps(foxglove_layout(cameras), indent=2) + "\n").encode())
     return target

@@ -26,7 +26,44 @@ from d3moe_logs.schemas import JSON_SCHEMAS, schema_bytes
 PROFILE = ""  # not a ROS profile: our own channels are protobuf + JSON
 
 
-class LogWriter:
+class MessageSink:
+    """The contract-level calls shared by every writer, built on its ``schema_id``/``channel_id``/``write``."""
+
+    _proto_schema_data: dict[str, bytes]
+
+    def schema_id(self, name: str, encoding: str, data: bytes) -> int:
+        raise NotImplementedError
+
+    def channel_id(self, topic: str, schema_id: int, message_encoding: str, metadata: dict[str, str] | None = None) -> int:
+        raise NotImplementedError
+
+    def write(self, channel_id: int, data: bytes, *, log_time_ns: int, publish_time_ns: int | None = None, sequence: int = 0) -> None:
+        raise NotImplementedError
+
+    def json_channel(self, topic: str, schema_name: str) -> int:
+        sid = self.schema_id(schema_name, "jsonschema", schema_bytes(schema_name))
+        return self.channel_id(topic, sid, "json")
+
+    def proto_channel(self, topic: str, message_type: type[ProtoMessage]) -> int:
+        full_name = message_type.DESCRIPTOR.full_name
+        data = self._proto_schema_data.get(full_name)
+        if data is None:
+            data = build_file_descriptor_set(message_type).SerializeToString()
+            self._proto_schema_data[full_name] = data
+        sid = self.schema_id(full_name, "protobuf", data)
+        return self.channel_id(topic, sid, "protobuf")
+
+    def write_json(self, topic: str, schema_name: str, record: Any, *, log_time_ns: int, publish_time_ns: int | None = None) -> None:
+        if schema_name not in JSON_SCHEMAS:
+            raise KeyError(f"unknown d3moe schema {schema_name!r}")
+        self.write(self.json_channel(topic, schema_name), encode(record), log_time_ns=log_time_ns, publish_time_ns=publish_time_ns)
+
+    def write_proto(self, topic: str, message: ProtoMessage, *, log_time_ns: int, publish_time_ns: int | None = None) -> None:
+        cid = self.proto_channel(topic, type(message))
+        self.write(cid, message.SerializeToString(), log_time_ns=log_time_ns, publish_time_ns=publish_time_ns)
+
+
+class LogWriter(MessageSink):
     """Writes one MCAP log. Use as a context manager.
 
     >>> with LogWriter("out.mcap", metadata=meta) as w:          # doctest: +SKIP
@@ -132,19 +169,6 @@ class LogWriter:
             self._channels[key] = cid
         return cid
 
-    def json_channel(self, topic: str, schema_name: str) -> int:
-        sid = self.schema_id(schema_name, "jsonschema", schema_bytes(schema_name))
-        return self.channel_id(topic, sid, "json")
-
-    def proto_channel(self, topic: str, message_type: type[ProtoMessage]) -> int:
-        full_name = message_type.DESCRIPTOR.full_name
-        data = self._proto_schema_data.get(full_name)
-        if data is None:
-            data = build_file_descriptor_set(message_type).SerializeToString()
-            self._proto_schema_data[full_name] = data
-        sid = self.schema_id(full_name, "protobuf", data)
-        return self.channel_id(topic, sid, "protobuf")
-
     # -- messages --------------------------------------------------------------------------------
     def write(self, channel_id: int, data: bytes, *, log_time_ns: int, publish_time_ns: int | None = None, sequence: int = 0) -> None:
         self._w.add_message(
@@ -156,15 +180,6 @@ class LogWriter:
         )
         self.messages_written += 1
         self.bytes_in_messages += len(data)
-
-    def write_json(self, topic: str, schema_name: str, record: Any, *, log_time_ns: int, publish_time_ns: int | None = None) -> None:
-        if schema_name not in JSON_SCHEMAS:
-            raise KeyError(f"unknown d3moe schema {schema_name!r}")
-        self.write(self.json_channel(topic, schema_name), encode(record), log_time_ns=log_time_ns, publish_time_ns=publish_time_ns)
-
-    def write_proto(self, topic: str, message: ProtoMessage, *, log_time_ns: int, publish_time_ns: int | None = None) -> None:
-        cid = self.proto_channel(topic, type(message))
-        self.write(cid, message.SerializeToString(), log_time_ns=log_time_ns, publish_time_ns=publish_time_ns)
 
     def add_metadata(self, name: str, record: dict[str, str]) -> None:
         self._w.add_metadata(name, record)

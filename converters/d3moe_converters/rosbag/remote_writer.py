@@ -18,14 +18,9 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
-from google.protobuf.message import Message as ProtoMessage
-from mcap_protobuf.schema import build_file_descriptor_set
-
 from d3moe_logs.errors import D3moeError
 from d3moe_logs.metadata import LogMetadata
-from d3moe_logs.records import encode
-from d3moe_logs.schemas import JSON_SCHEMAS, schema_bytes
-from d3moe_logs.writer import LogWriter
+from d3moe_logs.writer import LogWriter, MessageSink
 
 BATCH_BYTES = 4 * 1024 * 1024
 BATCH_OPS = 1024
@@ -70,7 +65,7 @@ def _serve(conn: Any, target: str, metadata: LogMetadata | None, compression: st
             pass
 
 
-class RemoteLogWriter:
+class RemoteLogWriter(MessageSink):
     """Same calls as ``LogWriter`` (as a context manager); the writing happens in a child process."""
 
     def __init__(self, target: str | Path, *, metadata: LogMetadata | None, compression: str = "zstd") -> None:
@@ -83,7 +78,7 @@ class RemoteLogWriter:
         self._ops: list[tuple[Any, ...]] = []
         self._pending = 0
         self._schemas: dict[tuple[str, str, bytes], int] = {}
-        self._channels: dict[tuple[str, int, str], int] = {}
+        self._channels: dict[tuple[str, int, str, tuple[tuple[str, str], ...]], int] = {}
         self._proto_schema_data: dict[str, bytes] = {}
         self._closed = False
         self.messages_written = 0
@@ -169,7 +164,7 @@ class RemoteLogWriter:
         return sid
 
     def channel_id(self, topic: str, schema_id: int, message_encoding: str, metadata: dict[str, str] | None = None) -> int:
-        key = (topic, schema_id, message_encoding)
+        key = (topic, schema_id, message_encoding, tuple(sorted((metadata or {}).items())))
         cid = self._channels.get(key)
         if cid is None:
             cid = len(self._channels) + 1
@@ -177,30 +172,10 @@ class RemoteLogWriter:
             self._op(("C", cid, topic, schema_id, message_encoding, dict(metadata or {})))
         return cid
 
-    def json_channel(self, topic: str, schema_name: str) -> int:
-        return self.channel_id(topic, self.schema_id(schema_name, "jsonschema", schema_bytes(schema_name)), "json")
-
-    def proto_channel(self, topic: str, message_type: type[ProtoMessage]) -> int:
-        full_name = message_type.DESCRIPTOR.full_name
-        data = self._proto_schema_data.get(full_name)
-        if data is None:
-            data = build_file_descriptor_set(message_type).SerializeToString()
-            self._proto_schema_data[full_name] = data
-        return self.channel_id(topic, self.schema_id(full_name, "protobuf", data), "protobuf")
-
     # -- messages --------------------------------------------------------------------------------
     def write(self, channel_id: int, data: bytes, *, log_time_ns: int, publish_time_ns: int | None = None, sequence: int = 0) -> None:
         t = int(log_time_ns)
         self._op(("M", channel_id, t, t if publish_time_ns is None else int(publish_time_ns), data), len(data))
-
-    def write_json(self, topic: str, schema_name: str, record: Any, *, log_time_ns: int, publish_time_ns: int | None = None) -> None:
-        if schema_name not in JSON_SCHEMAS:
-            raise KeyError(f"unknown d3moe schema {schema_name!r}")
-        self.write(self.json_channel(topic, schema_name), encode(record), log_time_ns=log_time_ns, publish_time_ns=publish_time_ns)
-
-    def write_proto(self, topic: str, message: ProtoMessage, *, log_time_ns: int, publish_time_ns: int | None = None) -> None:
-        cid = self.proto_channel(topic, type(message))
-        self.write(cid, message.SerializeToString(), log_time_ns=log_time_ns, publish_time_ns=publish_time_ns)
 
     def add_metadata(self, name: str, record: dict[str, str]) -> None:
         self._op(("MD", name, dict(record)))

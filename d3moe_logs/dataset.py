@@ -18,9 +18,11 @@ from typing import Any
 
 import numpy as np
 
-from d3moe_logs.contract import HISTORY_FRAMES, KEYFRAME_HZ, STYLES, Schema, Style, Topic
+from d3moe_logs.contract import HISTORY_FRAMES, KEYFRAME_HZ, STYLES, TRAJ_STEPS, Schema, Style, Topic
 from d3moe_logs.errors import D3moeError
 from d3moe_logs.features import command_feature, decode_image, ego_history_features
+from d3moe_logs.geometry import global_to_local_se2
+from d3moe_logs.maps import MapData
 from d3moe_logs.reader import LogReader
 from d3moe_logs.records import Agents, EgoState, StylePool, decode
 
@@ -42,6 +44,7 @@ class LogKeyframes:
     cameras: tuple[str, ...]
     has_images: list[set[str]]
     keyframe_hz: float = KEYFRAME_HZ
+    map: MapData | None = None  # the log's map (the scorer's DAC/DDC/LK), when it has one
 
     @classmethod
     def read(cls, path: str | Path) -> LogKeyframes:
@@ -72,6 +75,7 @@ class LogKeyframes:
                 cameras=cams,
                 has_images=[by_time[t]["images"] for t in times],
                 keyframe_hz=r.metadata.keyframe_hz,
+                map=r.map(),
             )
 
     def has_history(self, i: int) -> bool:
@@ -83,6 +87,11 @@ class LogKeyframes:
     def history(self, i: int) -> list[EgoState]:
         return self.egos[i - HISTORY_FRAMES + 1 : i + 1]
 
+    def has_future(self, i: int) -> bool:
+        """Keyframe ``i`` has the 4 s logged future (ego and agents) that the oracle forecast needs."""
+        last = i + TRAJ_STEPS
+        return last < len(self.egos) and all(self.agents[j] is not None for j in range(i + 1, last + 1))
+
     def eligibility(self, i: int, cameras: Sequence[str], *, need_pool: bool) -> str | None:
         """None when keyframe ``i`` can be used, else the reason it cannot."""
         if not self.has_history(i):
@@ -93,6 +102,48 @@ class LogKeyframes:
         if need_pool and self.pools[i] is None:
             return "no style pool (no full 4 s future)"
         return None
+
+
+class NoFuture(D3moeError):
+    """The oracle scorer was asked for at a keyframe without the logged 4 s future."""
+
+
+ORACLE_PREFIX = "oracle_"
+
+
+def score_keyframe(
+    lk: LogKeyframes, ki: int, poses: np.ndarray, mode: str = "causal"
+) -> tuple[list[dict[str, float | None]], str]:
+    """Score (C, 8, 3) ego-frame candidates at keyframe ``ki`` against its agents and the log's map.
+
+    ``mode="oracle"``: agents move as logged (NAVSIM's non-reactive PDMS; :class:`NoFuture` where the log
+    ends too soon). ``mode="causal"``: agents are forecast from the present keyframe alone, and where the
+    future exists the oracle scores are added under ``oracle_*`` keys. Returns per-candidate score dicts and
+    the mode used.
+    """
+    from d3moe_logs.scoring import causal_forecast, oracle_forecast, score_trajectories
+
+    ego = lk.egos[ki]
+    now = lk.agents[ki]
+    agents = now if now is not None else Agents.empty(lk.times_ns[ki])
+    world = ego.world_pose_se2
+    oracle = None
+    if lk.has_future(ki):
+        future = range(ki + 1, ki + 1 + TRAJ_STEPS)
+        fut = [(lk.egos[j], a) for j in future if (a := lk.agents[j]) is not None]
+        ref = global_to_local_se2(world, np.stack([lk.egos[j].world_pose_se2 for j in future]))
+        oracle = score_trajectories(
+            poses, ego, oracle_forecast(agents, ego, fut), map=lk.map, world_pose_se2=world, reference_poses=ref
+        ).as_dicts()
+    if mode == "oracle":
+        if oracle is None:
+            raise NoFuture(f"{lk.path}: keyframe {ki} has no logged 4 s future for the oracle scorer")
+        return oracle, "oracle"
+    causal = score_trajectories(poses, ego, causal_forecast(agents), map=lk.map, world_pose_se2=world).as_dicts()
+    if oracle is not None:
+        for c, o in zip(causal, oracle):
+            c.update({ORACLE_PREFIX + k: v for k, v in o.items()})
+    return causal, "causal"
 
 
 @dataclass
@@ -226,6 +277,15 @@ class McapKeyframeSource:
     def sample(self, i: int) -> dict[str, Any]:
         li, ki = self.index.entries[i]
         return {**self.features(li, ki), **self.targets(li, ki)}
+
+    def score_styles(self, i: int, poses: np.ndarray) -> list[dict[str, float | None]] | None:
+        """Oracle scores (NAVSIM's non-reactive PDMS and its parts) of sample ``i``'s (3, 8, 3) ego-frame
+        trajectories, with the log's map when it has one; None where the log lacks the 4 s future."""
+        li, ki = self.index.entries[i]
+        lk = self.index.logs[li]
+        if not lk.has_future(ki):
+            return None
+        return score_keyframe(lk, ki, np.asarray(poses, dtype=np.float64), "oracle")[0]
 
     def close(self) -> None:
         for r in self._readers.values():

@@ -77,7 +77,6 @@ def load_replay(path: str | Path, *, score_baseline: bool = True) -> list[Keyfra
                 cands[msg.log_time] = decode(Schema.PLANNER_CANDIDATES, msg.data)
             else:
                 sels[msg.log_time] = decode(Schema.PLANNER_SELECTION, msg.data)
-        m = r.map()
         name = r.metadata.log_name
     lk = LogKeyframes.read(p)
     pos = {t: i for i, t in enumerate(lk.times_ns)}
@@ -89,19 +88,19 @@ def load_replay(path: str | Path, *, score_baseline: bool = True) -> list[Keyfra
         kf = KeyframeEval(name, pc.token, ego.speed_mps, pc, sels[t], None if pool is None else pool.poses())
         if score_baseline:
             kf.cv_poses = constant_velocity(ego.velocity_mps[0], ego.velocity_mps[1])
-            kf.cv_scores = _score_baseline(lk, ki, kf.cv_poses, pc.scorer, m)
+            kf.cv_scores = _score_baseline(lk, ki, kf.cv_poses, pc.scorer)
         out.append(kf)
     return out
 
 
-def _score_baseline(lk: LogKeyframes, ki: int, poses: np.ndarray, mode: str, m: Any) -> dict[str, float | None]:
-    from d3moe_logs.replay import _NoFuture, _score_all
+def _score_baseline(lk: LogKeyframes, ki: int, poses: np.ndarray, mode: str) -> dict[str, float | None]:
+    from d3moe_logs.dataset import NoFuture, score_keyframe
 
     # Scored together with copies so the EP normaliser is the baseline's own progress (as a lone
     # candidate would be); the PDMS baseline is therefore an upper bound on its EP.
     try:
-        scores, _ = _score_all(lk, ki, np.stack([poses, poses, poses]), mode, m)
-    except _NoFuture:
+        scores, _ = score_keyframe(lk, ki, np.stack([poses, poses, poses]), mode)
+    except NoFuture:
         return {}
     return scores[0]
 

@@ -28,11 +28,10 @@ import numpy as np
 
 from d3moe_logs import foxglove as fx
 from d3moe_logs import markers
-from d3moe_logs.contract import EGO_FRAME, REPLAY_METADATA_NAME, TRAJ_STEPS, Schema, Style, Topic
-from d3moe_logs.dataset import LogKeyframes
+from d3moe_logs.contract import EGO_FRAME, REPLAY_METADATA_NAME, Schema, Style, Topic
+from d3moe_logs.dataset import LogKeyframes, NoFuture, score_keyframe
 from d3moe_logs.errors import ConfigError, TruncatedLogError
 from d3moe_logs.features import command_feature, decode_image, ego_history_features
-from d3moe_logs.maps import MapData
 from d3moe_logs.planner_api import Planner, PlannerBatch, PlannerOutput
 from d3moe_logs.reader import LogReader
 from d3moe_logs.records import PlannerCandidate, PlannerCandidates, PlannerSelection
@@ -40,9 +39,6 @@ from d3moe_logs.selection import SelectionRule
 from d3moe_logs.writer import LogWriter
 
 log = logging.getLogger(__name__)
-
-ORACLE_PREFIX = "oracle_"
-
 
 @dataclass(frozen=True)
 class ReplayOptions:
@@ -122,48 +118,6 @@ def salvage_mcap(src: Path, dst: Path) -> tuple[int, int | None]:
     return n, last
 
 
-def _score_all(
-    lk: LogKeyframes,
-    ki: int,
-    poses: np.ndarray,
-    mode: str,
-    m: MapData | None,
-) -> tuple[list[dict[str, float | None]], str]:
-    """Score the (3, 8, 3) candidates of keyframe ``ki``; returns per-style score dicts and the mode used."""
-    from d3moe_logs.records import Agents
-    from d3moe_logs.scoring import causal_forecast, oracle_forecast, score_trajectories
-
-    ego = lk.egos[ki]
-    now = lk.agents[ki]
-    agents = now if now is not None else Agents.empty(lk.times_ns[ki])
-    future_idx = range(ki + 1, ki + 1 + TRAJ_STEPS)
-    has_future = future_idx[-1] < len(lk.egos) and all(lk.agents[j] is not None for j in future_idx)
-    world = ego.world_pose_se2
-    oracle = None
-    if has_future:
-        fut = [(lk.egos[j], a) for j in future_idx if (a := lk.agents[j]) is not None]
-        ref = np.stack([e.world_pose_se2 for e in lk.egos[ki + 1 : ki + 1 + TRAJ_STEPS]])
-        from d3moe_logs.geometry import global_to_local_se2
-
-        ref_local = global_to_local_se2(world, ref)
-        oracle = score_trajectories(
-            poses, ego, oracle_forecast(agents, ego, fut), map=m, world_pose_se2=world, reference_poses=ref_local
-        ).as_dicts()
-    if mode == "oracle":
-        if oracle is None:
-            raise _NoFuture()
-        return oracle, "oracle"
-    causal = score_trajectories(poses, ego, causal_forecast(agents), map=m, world_pose_se2=world).as_dicts()
-    if oracle is not None:
-        for c, o in zip(causal, oracle):
-            c.update({ORACLE_PREFIX + k: v for k, v in o.items()})
-    return causal, "causal"
-
-
-class _NoFuture(Exception):
-    pass
-
-
 def _batch_inputs(reader: LogReader, lk: LogKeyframes, kis: list[int], planner: Planner) -> PlannerBatch:
     cams = planner.cameras
     hw = planner.image_hw
@@ -190,7 +144,6 @@ def plan_log(
     progress: Callable[[int], None] | None = None,
 ) -> list[tuple[PlannerCandidates, PlannerSelection]]:
     """Pass 1: plan, score and select every eligible keyframe of one log."""
-    m = reader.map()
     eligible: list[int] = []
     for ki in range(len(lk.times_ns)):
         why = lk.eligibility(ki, planner.cameras, need_pool=False)
@@ -220,7 +173,7 @@ def plan_log(
             report.plan_seconds += dt
             t1 = time.perf_counter()
             for row, ki in enumerate(kis):
-                results.append(_one(lk, ki, out, row, dt / len(kis), options, m, labeler, report))
+                results.append(_one(lk, ki, out, row, dt / len(kis), options, labeler, report))
             report.score_seconds += time.perf_counter() - t1
             if progress is not None:
                 progress(len(kis))
@@ -234,7 +187,6 @@ def _one(
     row: int,
     latency_s: float,
     options: ReplayOptions,
-    m: MapData | None,
     labeler: Any,
     report: ReplayReport,
 ) -> tuple[PlannerCandidates, PlannerSelection]:
@@ -242,8 +194,8 @@ def _one(
     token = lk.egos[ki].token
     poses = np.asarray(out.poses[row], dtype=np.float64)  # (3, 8, 3)
     try:
-        scores, mode = _score_all(lk, ki, poses, options.scorer, m)
-    except _NoFuture:
+        scores, mode = score_keyframe(lk, ki, poses, options.scorer)
+    except NoFuture:
         scores = [{} for _ in range(3)]
         mode = "oracle"
         report.skipped["oracle scorer: no logged 4 s future (left unscored)"] += 1

@@ -137,3 +137,41 @@ def test_distributed_training_on_gloo(tmp_path: Path) -> None:
     mp.spawn(_ddp_worker, args=(2, _free_port(), str(tmp_path)), nprocs=2, join=True)
     model, header = load_checkpoint(tmp_path / "last")
     assert header.training["world_size"] == 2
+
+
+def test_validation_on_mcap_reports_the_oracle_pdms_per_style(tmp_path: Path) -> None:
+    """Epoch validation scores the generated trajectories with the scorer (the log's map and logged agents)."""
+    from d3moe_converters.navsim import NavsimSource, convert_log
+    from d3moe_logs.contract import STYLE_NAMES
+    from d3moe_logs.dataset import KeyframeIndex, McapKeyframeSource
+    from d3moe_logs.synth import SynthConfig, write_navsim_world
+    from d3moe_model.builtin import resolve_checkpoint
+    from d3moe_model.checkpoint import read_header
+    from d3moe_model.train import evaluate
+
+    rep = write_navsim_world(tmp_path, SynthConfig(logs=1, frames=20, seed=5, cameras=("CAM_F0",), image_size=(128, 72)))
+    log = tmp_path / "log.mcap"
+    assert convert_log(NavsimSource(tmp_path, "synth"), rep.log_names[0], log, maps_dir=tmp_path / "maps").ok
+    ckpt = resolve_checkpoint("builtin")
+    model, header = load_checkpoint(ckpt)
+    index = KeyframeIndex.build([log], cameras=model.config.cameras, need_pool=False)
+
+    class Recording(McapKeyframeSource):
+        seen: list[float] = []
+
+        def score_styles(self, i: int, poses: object) -> list[dict[str, float | None]] | None:
+            out = super().score_styles(i, poses)  # type: ignore[arg-type]
+            if out is not None:
+                assert out[0]["dac"] is not None  # the map is used
+                self.seen.append(float(out[1]["pdms"] or 0.0))
+            return out
+
+    src = Recording(index, cameras=model.config.cameras, image_hw=model.config.image_hw)
+    val = evaluate(model, src, read_header(ckpt).routing, batch_size=4)
+    lk = index.logs[0]
+    expected = sum(lk.has_future(ki) for _, ki in index.entries)
+    assert 0 < expected < len(index)  # the last keyframes of the log have no 4 s future
+    assert val.pdms_keyframes == expected == len(Recording.seen)
+    assert set(val.pdms) == set(STYLE_NAMES) and all(0.0 <= v <= 1.0 for v in val.pdms.values())
+    assert val.pdms["normal"] == pytest.approx(sum(Recording.seen) / len(Recording.seen))
+    assert type(val).from_dict(val.to_dict()) == val

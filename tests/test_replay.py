@@ -157,3 +157,25 @@ def test_truncated_input_fails_clearly_or_recovers(converted_log: Path, tmp_path
 def test_replay_refuses_to_overwrite_its_input(converted_log: Path) -> None:
     with pytest.raises(ConfigError, match="overwrite"):
         replay_log(converted_log, converted_log, ConstantVelocityPlanner(), ReplayOptions())
+
+
+def test_training_source_scores_styles_with_the_map_and_logged_agents(converted_log: Path) -> None:
+    from d3moe_logs.dataset import KeyframeIndex, McapKeyframeSource
+
+    index = KeyframeIndex.build([converted_log], cameras=("CAM_F0",), need_pool=False)
+    src = McapKeyframeSource(index, cameras=("CAM_F0",), image_hw=(32, 64), cache=False)
+    lk = index.logs[0]
+    with_future = [i for i, (_, ki) in enumerate(index.entries) if lk.has_future(ki)]
+    without = [i for i, (_, ki) in enumerate(index.entries) if not lk.has_future(ki)]
+    assert with_future and without
+    i = with_future[0]
+    pool = src.sample(i)["targets"].astype(np.float64)  # (3, 8, 3): the style pool itself
+    assert src.sample(i)["target_valid"].all()
+    scores = src.score_styles(i, pool)
+    assert scores is not None and len(scores) == 3
+    assert scores[int(Style.NORMAL)]["nc"] == 1.0 and scores[int(Style.NORMAL)]["dac"] == 1.0  # the logged drive
+    off_road = pool.copy()
+    off_road[:, :, 1] += np.linspace(5.0, 60.0, 8)  # veer 60 m to the left
+    veered = src.score_styles(i, off_road)
+    assert veered is not None and all(s["dac"] == 0.0 and s["pdms"] == 0.0 for s in veered)
+    assert src.score_styles(without[0], pool) is None

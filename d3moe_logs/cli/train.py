@@ -104,6 +104,9 @@ def train(
             ade = ", ".join(f"{k} {v:.2f}" for k, v in r.val.ade_m.items())
             agree = ", ".join(f"{k} {100 * v:.0f}%" for k, v in r.val.router_agreement.items())
             line += f"; val ADE m: {ade}; router agreement: {agree}"
+            if r.val.pdms:
+                pdms = ", ".join(f"{k} {v:.3f}" for k, v in r.val.pdms.items())
+                line += f"; oracle PDMS ({r.val.pdms_keyframes} keyframes): {pdms}"
         click.echo(line)
 
     provenance = {"logs": [str(p) for p in paths], "val_logs": [str(p) for p in val_logs], "command": "d3moe-logs train"}

@@ -18,7 +18,7 @@ import os
 import time
 from collections.abc import Callable, Iterator
 from contextlib import AbstractContextManager, nullcontext
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Final
 
@@ -73,6 +73,11 @@ class ValMetrics:
     ade_m: dict[str, float]  # per style name
     fde_m: dict[str, float]
     router_agreement: dict[str, float]  # "lateral" / "longitudinal": router top-1 == label argmax
+    # Mean oracle PDMS per style (the scorer against the logged agents, with the log's map when it has one),
+    # the three styles scored together as replay scores them; over the pdms_keyframes keyframes whose log
+    # holds the 4 s future and whose source can score (``score_styles``); empty when none could be scored.
+    pdms: dict[str, float] = field(default_factory=dict)
+    pdms_keyframes: int = 0
 
     @property
     def mean_ade_m(self) -> float:
@@ -85,12 +90,19 @@ class ValMetrics:
             "ade_m": self.ade_m,
             "fde_m": self.fde_m,
             "router_agreement": self.router_agreement,
+            "pdms": self.pdms,
+            "pdms_keyframes": self.pdms_keyframes,
         }
 
     @classmethod
     def from_dict(cls, raw: dict[str, Any]) -> ValMetrics:
         return cls(
-            int(raw["n_keyframes"]), dict(raw["ade_m"]), dict(raw["fde_m"]), dict(raw["router_agreement"])
+            int(raw["n_keyframes"]),
+            dict(raw["ade_m"]),
+            dict(raw["fde_m"]),
+            dict(raw["router_agreement"]),
+            dict(raw.get("pdms") or {}),  # absent in checkpoints written before PDMS was validated
+            int(raw.get("pdms_keyframes", 0)),
         )
 
 
@@ -225,7 +237,9 @@ def evaluate(
     device: str | torch.device = "cpu",
     num_workers: int = 0,
 ) -> ValMetrics:
-    """ADE/FDE per style (metres, valid targets only) and router top-1 agreement with the routing labels."""
+    """ADE/FDE per style (metres, valid targets only), router top-1 agreement with the routing labels and,
+    where the source offers ``score_styles(i, poses)`` (``McapKeyframeSource`` does), the oracle PDMS per
+    style."""
     dev = torch.device(device)
     was_training = model.training
     model.eval()
@@ -239,6 +253,9 @@ def evaluate(
     agree = {"lateral": 0.0, "longitudinal": 0.0}
     n_rows = 0
     n = 0
+    score_styles = getattr(source, "score_styles", None)
+    pdms_sum = np.zeros(3)
+    n_scored = 0
     for batch in _batches(loader):
         b = batch.to(dev)
         g = generate(model, diffusion, b.images, b.ego_history, b.command, steps=steps, generator=gen)
@@ -252,6 +269,13 @@ def evaluate(
             agree["lateral"] += float(((g.lateral_expert.cpu().numpy() == lat_lbl) & valid).sum())
             agree["longitudinal"] += float(((g.longitudinal_expert.cpu().numpy() == lon_lbl) & valid).sum())
             n_rows += int(valid.sum())
+        if callable(score_styles):
+            poses = g.poses.float().cpu().numpy().astype(np.float64)  # (B, 3, 8, 3), contract Style order
+            for row in range(len(batch)):
+                scores = score_styles(n + row, poses[row])
+                if scores is not None:
+                    pdms_sum += [float(sc.get("pdms") or 0.0) for sc in scores]
+                    n_scored += 1
         n += len(batch)
     model.train(was_training)
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -262,6 +286,8 @@ def evaluate(
         ade_m={s: float(ade[i]) if count[i] else math.nan for i, s in enumerate(STYLE_NAMES)},
         fde_m={s: float(fde[i]) if count[i] else math.nan for i, s in enumerate(STYLE_NAMES)},
         router_agreement={k: (v / n_rows if n_rows else math.nan) for k, v in agree.items()},
+        pdms={s: float(pdms_sum[i] / n_scored) for i, s in enumerate(STYLE_NAMES)} if n_scored else {},
+        pdms_keyframes=n_scored,
     )
 
 
@@ -528,7 +554,8 @@ def train(
                     epoch + 1,
                     epochs,
                     train_loss["total"],
-                    f", val mean ADE {val.mean_ade_m:.3f} m" if val else "",
+                    (f", val mean ADE {val.mean_ade_m:.3f} m" if val else "")
+                    + (f", normal PDMS {val.pdms['normal']:.3f}" if val and "normal" in val.pdms else ""),
                     report.seconds,
                 )
                 if on_validation is not None:

@@ -1,7 +1,8 @@
 """The style pool: aggressive, normal and conservative reference trajectories per keyframe (paper §III-A).
 
 For a keyframe with a full 4 s future, **normal** is the logged future. The other two are synthesised from it,
-several candidates each, all scored in one call of :func:`d3moe_logs.scoring.score_trajectories`:
+several candidates each, all scored in one call of the scorer (:func:`d3moe_logs.scoring.score_trajectories`;
+for a log, the candidates of many keyframes together, with the same results):
 
 - **aggressive** (rule ``speed_scale``): the logged speed profile scaled by 1.05-1.25, blended in over 1.5 or
   2.5 s (so the first steps continue the car's present motion), re-parametrised by arc length along the logged
@@ -38,6 +39,7 @@ import logging
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -53,12 +55,11 @@ from d3moe_logs.scoring import (
     ScorerMode,
     causal_forecast,
     oracle_forecast,
-    score_trajectories,
     simulate,
 )
 from d3moe_logs.scoring.constants import EGO_FRONT_LENGTH_M, EGO_HALF_WIDTH_M, SIM_DT_S
 from d3moe_logs.scoring.paths import Polyline, lane_reference_path_in_ego_frame
-from d3moe_logs.scoring.pdm import raw_progress
+from d3moe_logs.scoring.pdm import ScoringScene, raw_progress_of_states, score_scenes
 from d3moe_logs.scoring.simulate import smoothstep
 
 log = logging.getLogger(__name__)
@@ -297,6 +298,7 @@ class _Scene:
         pose: np.ndarray,
     ) -> None:
         sim = simulate(logged[None], ego)
+        self.logged_states = sim  # the logged drive as the scorer simulates it
         self.forecast = forecast
         self.lane: Polyline | None = None  # the lane centerline ahead, ego frame
         if map_data is not None and map_data.lanes:
@@ -476,9 +478,17 @@ def _blend(scale: float, blend_s: float) -> np.ndarray:
     return 1.0 + (scale - 1.0) * smoothstep(_T_FINE / blend_s)
 
 
+@lru_cache(maxsize=16)
+def _blends(combos: tuple[tuple[float, float], ...]) -> np.ndarray:
+    """(C, len(_T_FINE)) the speed factors of (scale, blend time) combinations (read-only, kept)."""
+    out = np.stack([_blend(a, b) for a, b in combos])
+    out.setflags(write=False)
+    return out
+
+
 def _aggressive(scene: _Scene, scales: Sequence[float], blends: Sequence[float], fallback: bool) -> _Family:
     path = scene.path()
-    combos = [(a, b) for a in scales for b in blends]
+    combos = tuple((a, b) for a in scales for b in blends)
     return _Family(
         Style.AGGRESSIVE,
         "speed_scale_fallback" if fallback else "speed_scale",
@@ -492,7 +502,7 @@ def _aggressive(scene: _Scene, scales: Sequence[float], blends: Sequence[float],
             for a, b in combos
         ],
         path,
-        np.stack([scene.speed_log_fine * _blend(a, b) for a, b in combos]),
+        scene.speed_log_fine * _blends(combos),
         np.full(len(combos), AGGRESSIVE_HEADWAY_S),
         fallback=fallback,
     )
@@ -505,7 +515,7 @@ def _gap_keep(scene: _Scene, scales: Sequence[float], blend_s: float, fallback: 
         "gap_keep_fallback" if fallback else "gap_keep",
         [{"scale": b, "blend_s": blend_s, "headway_s": h} for b, h in combos],
         scene.path(),
-        np.stack([scene.speed_log_fine * _blend(b, blend_s) for b, _ in combos]),
+        scene.speed_log_fine * _blends(tuple((b, blend_s) for b, _ in combos)),
         np.array([h for _, h in combos]),
         stage=1,
         fallback=fallback,
@@ -652,26 +662,39 @@ class _Keyframe:
 def _choose(kf: _Keyframe, family_poses: Sequence[np.ndarray]) -> StylePool:
     """Score the keyframe's candidates (driven: ``family_poses``, one (C, 8, 3) per family) and keep one per
     style; see the module docstring."""
-    token, ego, logged, forecast, use_map, pose = kf.token, kf.ego, kf.logged, kf.forecast, kf.map, kf.pose
-    normal = _Candidate(Style.NORMAL, "logged", {}, logged)
-    pool = [normal]
+    return _choose_all([kf], [family_poses])[0]
+
+
+def _choose_all(kfs: Sequence[_Keyframe], family_poses: Sequence[Sequence[np.ndarray]]) -> list[StylePool]:
+    """:func:`_choose` for many keyframes of one log, their candidates scored in one call."""
+    pools = [_pool(kf, poses) for kf, poses in zip(kfs, family_poses)]
+    scenes = []
+    for kf, pool in zip(kfs, pools):
+        # EP relative to the logged drive: its raw progress, measured as the scorer measures it
+        normal_progress = float(
+            raw_progress_of_states(
+                kf.scene.logged_states, kf.ego, map=kf.map, world_pose_se2=kf.pose, reference_poses=kf.logged
+            )[0]
+        )
+        poses = np.stack([c.poses for c in pool])
+        scenes.append(ScoringScene(poses, kf.ego, kf.forecast, kf.pose, kf.logged, normal_progress))
+    use_map = kfs[0].map if kfs else None
+    results = score_scenes(scenes, map=use_map)
+    return [_keep(kf, pool, sc.candidates, r) for kf, pool, sc, r in zip(kfs, pools, scenes, results)]
+
+
+def _pool(kf: _Keyframe, family_poses: Sequence[np.ndarray]) -> list[_Candidate]:
+    """The keyframe's candidates: the logged drive (normal), then every family's."""
+    pool = [_Candidate(Style.NORMAL, "logged", {}, kf.logged)]
     for fam, fam_poses in zip(kf.families, family_poses):
         pool += fam.candidates(fam_poses)
-    poses = np.stack([c.poses for c in pool])
+    return pool
 
-    # EP relative to the logged drive: its raw progress, measured as the scorer measures it
-    normal_progress = float(
-        raw_progress(logged[None], ego, map=use_map, world_pose_se2=pose, reference_poses=logged)[0]
-    )
-    result = score_trajectories(
-        poses,
-        ego,
-        forecast,
-        map=use_map,
-        world_pose_se2=pose,
-        reference_poses=logged,
-        ep_normaliser_m=normal_progress,
-    )
+
+def _keep(kf: _Keyframe, pool: list[_Candidate], poses: np.ndarray, result: ScoreResult) -> StylePool:
+    """The pool of one keyframe from its scored candidates ``pool`` ((N, 8, 3) ``poses``)."""
+    token = kf.token
+    normal = pool[0]
     mean_speed = trajectory_features(poses)[:, Feature.MEAN_SPEED_MPS]
     comfortable = result.comfort == 1.0
     clean = _clean(result)
@@ -749,8 +772,8 @@ def style_pools_for_sequence(
 
     A frame has a full future when the 8 keyframes after it exist and follow each other at 0.5 s (+- 0.1 s).
     The logged future and the forecasts (oracle: the next 8 keyframes' agents; causal: this frame's) are built
-    here. The keyframes' candidates are driven in batches of 32 keyframes (:func:`_retime`); every pool is
-    the one :func:`build_style_pool` makes for its keyframe alone.
+    here. The keyframes' candidates are driven (:func:`_retime`) and scored (``scoring.pdm.score_scenes``) in
+    batches of 32 keyframes; every pool is the one :func:`build_style_pool` makes for its keyframe alone.
     """
     if len(ego_states) != len(agents):
         raise ValueError(f"{len(ego_states)} ego states but {len(agents)} agent frames")
@@ -762,8 +785,10 @@ def style_pools_for_sequence(
     def flush() -> None:  # drive the pending keyframes' candidates together, then choose per keyframe
         jobs = [(kf.scene, f) for _, kf in pending for f in kf.families]
         driven = iter(_retime(jobs))
-        for i, kf in pending:
-            out[i] = _choose(kf, [next(driven) for _ in kf.families])
+        kfs = [kf for _, kf in pending]
+        chosen = _choose_all(kfs, [[next(driven) for _ in kf.families] for kf in kfs])
+        for (i, _), pool in zip(pending, chosen):
+            out[i] = pool
         pending.clear()
 
     for i, ego in enumerate(ego_states):

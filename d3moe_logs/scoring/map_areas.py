@@ -95,6 +95,10 @@ class EgoAreas:
     ``non_drivable``, ``oncoming`` and the intersection flags are computed for every state (DAC, DDC and lane
     keeping need them all). "In multiple lanes" only matters where a collision or a TTC hit is being judged,
     so it is computed on demand for those (candidate, state) pairs by :meth:`multiple_lanes_at`.
+
+    The candidates may belong to several scenes (:func:`ego_areas_of_scenes`): then ``world_pose_se2`` is
+    (N, 3), one pose per candidate, ``lane_lines`` (S, G), one row of nearby lanes per scene, ``scene_of_row``
+    (N,) says which, and ``scene_has_lanes`` (S,) which scenes have lanes nearby (``has_lanes``: any).
     """
 
     def __init__(
@@ -112,6 +116,8 @@ class EgoAreas:
         lane_grid: SegmentGrid | None = None,
         lane_lines: np.ndarray | None = None,
         intersections: Any | None = None,
+        scene_of_row: np.ndarray | None = None,
+        scene_has_lanes: np.ndarray | None = None,
     ) -> None:
         self.non_drivable = non_drivable
         self.oncoming = oncoming
@@ -120,24 +126,32 @@ class EgoAreas:
         self._intersections = intersections  # (the geometry to ask, then)
         self.has_drivable = has_drivable
         self.has_lanes = has_lanes
+        self.scene_has_lanes = np.array([has_lanes]) if scene_has_lanes is None else scene_has_lanes
         self._states = states
-        self._pose = world_pose_se2
+        self._pose = world_pose_se2  # (3,), or (N, 3) with scene_of_row
+        self._scene_of_row = scene_of_row
         self._lanes = lanes  # nearby lane centerlines (world) with their half widths
         if lane_grid is None or lane_lines is None:  # index the given lanes themselves
             lane_grid = SegmentGrid([line for line, _ in lanes], [w for _, w in lanes])
             lane_lines = np.ones(len(lanes), dtype=bool)
         self._grid = lane_grid  # a grid holding (at least) those lanes ...
-        self._grid_lines = lane_lines  # ... (G,) bool: its lines that are among them
+        self._grid_lines = lane_lines  # ... (G,) bool: its lines that are among them (or (S, G) per scene)
+
+    def _pose_of(self, n_idx: np.ndarray) -> np.ndarray:
+        """The world pose of candidates ``n_idx`` ((3,) when all share one, else (P, 3))."""
+        return self._pose if self._scene_of_row is None else self._pose[n_idx]
 
     @property
     def rear_in_intersection(self) -> np.ndarray:
         """(N, T) bool: the rear axle in an intersection (TTC's "in an intersection")."""
         if self._rear_in_intersection is None:
-            rears = _to_world(self._pose, np.stack([self._states.x_m, self._states.y_m], axis=-1))
+            st = self._states
+            pose = self._pose if self._scene_of_row is None else self._pose[:, None]
+            rears = _to_world(pose, np.stack([st.x_m, st.y_m], axis=-1))
             self._rear_in_intersection = (
                 _in_geometry(self._intersections, rears)
                 if self._intersections is not None
-                else np.zeros(self._states.x_m.shape, dtype=bool)
+                else np.zeros(st.x_m.shape, dtype=bool)
             )
         return self._rear_in_intersection
 
@@ -146,7 +160,9 @@ class EgoAreas:
         if self._rear_in_intersection is not None or self._intersections is None:
             return self.rear_in_intersection[n_idx, t_idx]
         st = self._states
-        rears = _to_world(self._pose, np.stack([st.x_m[n_idx, t_idx], st.y_m[n_idx, t_idx]], axis=-1))
+        rears = _to_world(
+            self._pose_of(n_idx), np.stack([st.x_m[n_idx, t_idx], st.y_m[n_idx, t_idx]], axis=-1)
+        )
         return _in_geometry(self._intersections, rears)
 
     def multiple_lanes_at(self, n_idx: np.ndarray, t_idx: np.ndarray | int) -> np.ndarray:
@@ -155,14 +171,18 @@ class EgoAreas:
         n_arr = np.asarray(n_idx, dtype=np.int64)
         t_arr = np.broadcast_to(np.asarray(t_idx, dtype=np.int64), n_arr.shape)
         st = self._states
+        pose = self._pose_of(n_arr)
         corners = _to_world(
-            self._pose,
+            pose if pose.ndim == 1 else pose[:, None],
             footprint_corners(st.x_m[n_arr, t_arr], st.y_m[n_arr, t_arr], st.heading_rad[n_arr, t_arr]),
         )  # (P, 4, 2)
         p = len(n_arr)
         if p == 0:
             return np.zeros(0, dtype=bool)
-        q, seg, _ = self._grid.near(corners.reshape(-1, 2), flat_ends=True, line_mask=self._grid_lines)
+        mask_of_corner = None if self._scene_of_row is None else np.repeat(self._scene_of_row[n_arr], 4)
+        q, seg, _ = self._grid.near(
+            corners.reshape(-1, 2), flat_ends=True, line_mask=self._grid_lines, mask_of_point=mask_of_corner
+        )
         n_lines = max(1, self._grid.n_lines)
         corner_line = np.unique(q * n_lines + self._grid.line_of[seg])  # (corner, lane) inside
         corner, line = np.divmod(corner_line, n_lines)
@@ -188,19 +208,34 @@ def _in_geometry(geom: Any, points: np.ndarray) -> np.ndarray:
 
 
 def _to_world(pose: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    c, s = np.cos(pose[2]), np.sin(pose[2])
+    """(..., 2) ego-frame points in the world: ``pose`` (3,), or (..., 3) broadcasting against the points."""
+    c, s = np.cos(pose[..., 2]), np.sin(pose[..., 2])
     out = np.empty_like(xy)
-    out[..., 0] = pose[0] + c * xy[..., 0] - s * xy[..., 1]
-    out[..., 1] = pose[1] + s * xy[..., 0] + c * xy[..., 1]
+    out[..., 0] = pose[..., 0] + c * xy[..., 0] - s * xy[..., 1]
+    out[..., 1] = pose[..., 1] + s * xy[..., 0] + c * xy[..., 1]
     return out
 
 
 def ego_areas(states: SimulatedStates, map_data: MapData, world_pose_se2: np.ndarray) -> EgoAreas:
     """The area flags of every state of every candidate (see the module docstring)."""
+    pose = np.asarray(world_pose_se2, dtype=np.float64).reshape(1, 3)
+    return ego_areas_of_scenes(states, map_data, pose, np.array([0, len(states)]))
+
+
+def ego_areas_of_scenes(
+    states: SimulatedStates, map_data: MapData, world_poses_se2: np.ndarray, row_start: np.ndarray
+) -> EgoAreas:
+    """:func:`ego_areas` of the candidates of several scenes on one map, stacked: scene k owns rows
+    ``row_start[k]:row_start[k + 1]`` and has the ego at ``world_poses_se2[k]`` ((S, 3)). Each candidate's
+    flags are those of its scene scored alone."""
     geom = map_geometry(map_data)
-    pose = np.asarray(world_pose_se2, dtype=np.float64)
-    centres = _to_world(pose, states.centers())  # (N, T, 2)
-    heading_w = states.heading_rad + pose[2]
+    poses = np.asarray(world_poses_se2, dtype=np.float64).reshape(-1, 3)
+    single = len(poses) == 1
+    scene_of_row = np.repeat(np.arange(len(poses)), np.diff(row_start))
+    pose_of_row = poses[0] if single else poses[scene_of_row]  # (3,) or (N, 3)
+    pose_rt = pose_of_row if single else pose_of_row[:, None]  # broadcasting over the states
+    centres = _to_world(pose_rt, states.centers())  # (N, T, 2)
+    heading_w = states.heading_rad + pose_rt[..., 2]
     shape = states.x_m.shape
 
     non_drivable = np.zeros(shape, dtype=bool)
@@ -212,8 +247,9 @@ def ego_areas(states: SimulatedStates, map_data: MapData, world_pose_se2: np.nda
             else np.ones(shape, bool)
         )
         if edge.any():
+            pose_edge = pose_of_row if single else pose_of_row[np.nonzero(edge)[0]][:, None]
             corners = _to_world(
-                pose, footprint_corners(states.x_m[edge], states.y_m[edge], states.heading_rad[edge])
+                pose_edge, footprint_corners(states.x_m[edge], states.y_m[edge], states.heading_rad[edge])
             )
             non_drivable[edge] = ~_in_geometry(geom.drivable, corners).all(axis=-1)
     if geom.intersections is not None:
@@ -221,37 +257,46 @@ def ego_areas(states: SimulatedStates, map_data: MapData, world_pose_se2: np.nda
     else:
         centre_inter = np.zeros(shape, dtype=bool)
 
-    flat_centres = centres.reshape(-1, 2)
-    lo = flat_centres.min(axis=0) - EGO_CIRCUMRADIUS_M
-    hi = flat_centres.max(axis=0) + EGO_CIRCUMRADIUS_M
-    lanes: list[tuple[Polyline, float]] = []
-    near = geom.lanes.near((lo[0], lo[1], hi[0], hi[1]))
-    for i in near:
-        line = geom.lanes.lines[int(i)]
-        if line is not None:
-            lanes.append((line, geom.lanes.lanes[int(i)].width_m / 2.0))
-    near_mask = np.zeros(len(geom.lanes.lanes), dtype=bool)
-    near_mask[near] = True
-    grid_lines = near_mask[geom.lane_of_line]  # (G,) the grid's lines among the nearby lanes
+    # the lanes near each scene's centres
+    bounds = np.full((len(poses), 4), np.nan)  # (S, 4) xmin, ymin, xmax, ymax; NaN (near nothing): no rows
+    for k, (r0, r1) in enumerate(zip(row_start[:-1].tolist(), row_start[1:].tolist())):
+        if r1 > r0:
+            scene_centres = centres[r0:r1].reshape(-1, 2)
+            bounds[k, :2] = scene_centres.min(axis=0) - EGO_CIRCUMRADIUS_M
+            bounds[k, 2:] = scene_centres.max(axis=0) + EGO_CIRCUMRADIUS_M
+    near_mask = geom.lanes.near_mask(bounds)  # (S, L)
+    has_line = np.array([line is not None for line in geom.lanes.lines], dtype=bool)
+    scene_has_lanes = (near_mask & has_line).any(axis=1)  # (S,)
+    grid_lines = near_mask[:, geom.lane_of_line]  # (S, G) the grid's lines among each scene's nearby lanes
     in_aligned_lane = np.zeros(shape, dtype=bool)
-    if lanes:
-        # per (centre, nearby lane) holding it: the lane's direction at its nearest segment
-        p_idx, _, seg = geom.lane_grid.nearest_per_line(flat_centres, flat_ends=True, line_mask=grid_lines)
+    if scene_has_lanes.any():
+        # per (centre, lane) holding it: the lane's direction at its nearest segment. (Every lane holding a
+        # centre is among its scene's nearby lanes -- their boxes are grown by the circumradius -- so the
+        # whole grid is asked.)
+        p_idx, _, seg = geom.lane_grid.nearest_per_line(centres.reshape(-1, 2), flat_ends=True)
         lane_heading = geom.lane_grid.heading[seg]
         aligned = np.abs(wrap_angle(heading_w.reshape(-1)[p_idx] - lane_heading)) < _ALIGNED_RAD
         in_aligned_lane.reshape(-1)[p_idx[aligned]] = True
-    has_lanes = len(lanes) > 0
+    lanes: list[tuple[Polyline, float]] = []
+    if single:
+        for i in np.flatnonzero(near_mask[0]):
+            line = geom.lanes.lines[int(i)]
+            if line is not None:
+                lanes.append((line, geom.lanes.lanes[int(i)].width_m / 2.0))
+    oncoming = ~in_aligned_lane & scene_has_lanes[scene_of_row][:, None]
     return EgoAreas(
         non_drivable=np.asarray(non_drivable, dtype=bool),
-        oncoming=~in_aligned_lane if has_lanes else np.zeros(shape, dtype=bool),
+        oncoming=oncoming,
         center_in_intersection=centre_inter,
         rear_in_intersection=None,  # computed for the pairs TTC asks about
         has_drivable=geom.drivable is not None,
-        has_lanes=has_lanes,
+        has_lanes=bool(scene_has_lanes.any()),
         states=states,
-        world_pose_se2=pose,
+        world_pose_se2=pose_of_row,
         lanes=tuple(lanes),
         lane_grid=geom.lane_grid,
-        lane_lines=grid_lines,
+        lane_lines=grid_lines[0] if single else grid_lines,
         intersections=geom.intersections,
+        scene_of_row=None if single else scene_of_row,
+        scene_has_lanes=scene_has_lanes,
     )

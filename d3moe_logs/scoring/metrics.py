@@ -6,7 +6,9 @@ and says where it differs.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from enum import IntEnum
+from functools import cached_property
 
 import numpy as np
 
@@ -45,7 +47,36 @@ from d3moe_logs.scoring.forecast import AgentForecast, ForecastColumn
 from d3moe_logs.scoring.map_areas import EgoAreas
 from d3moe_logs.scoring.paths import Polyline
 from d3moe_logs.scoring.savgol import savgol_matrix
-from d3moe_logs.scoring.simulate import SimulatedStates
+from d3moe_logs.scoring.simulate import SimulatedStates, blockwise_matmul
+
+
+# -- several scenes at once ----------------------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class SceneLayout:
+    """The scenes of candidates scored together: scene k owns the candidates (rows of the states)
+    ``row_start[k]:row_start[k + 1]`` and the agents (of the stacked forecast) ``agent_start[k]:agent_start[k +
+    1]``; a candidate only meets the agents of its own scene. Every metric gives each candidate exactly what
+    it gets when its scene is scored alone."""
+
+    row_start: np.ndarray  # (S + 1,) int64, starts at 0
+    agent_start: np.ndarray  # (S + 1,) int64, starts at 0
+
+    def __len__(self) -> int:
+        return len(self.row_start) - 1
+
+    @cached_property
+    def scene_of_row(self) -> np.ndarray:
+        """(N,) the scene of each candidate."""
+        return np.repeat(np.arange(len(self)), np.diff(self.row_start))
+
+    @cached_property
+    def scene_of_agent(self) -> np.ndarray:
+        """(A,) the scene of each agent."""
+        return np.repeat(np.arange(len(self)), np.diff(self.agent_start))
+
+    def own_agents(self) -> np.ndarray:
+        """(N, A) bool: the agents of each candidate's scene."""
+        return self.scene_of_row[:, None] == self.scene_of_agent[None, :]
 
 
 # -- comfort -------------------------------------------------------------------------------------------------
@@ -60,7 +91,9 @@ class ComfortCheck(IntEnum):
     YAW_RATE = 5
 
 
-def comfort_signals(states: SimulatedStates) -> dict[ComfortCheck, np.ndarray]:
+def comfort_signals(
+    states: SimulatedStates, layout: SceneLayout | None = None
+) -> dict[ComfortCheck, np.ndarray]:
     """The six filtered (N, 41) signals NAVSIM bounds (``pdm_comfort_metrics.py``).
 
     Accelerations are taken at the footprint centre as NAVSIM does, but with the rigid-body shift done right:
@@ -72,16 +105,21 @@ def comfort_signals(states: SimulatedStates) -> dict[ComfortCheck, np.ndarray]:
     n_t = states.x_m.shape[1]
     smooth = savgol_matrix(n_t, *ACCEL_SAVGOL).T
     deriv = savgol_matrix(n_t, *JERK_SAVGOL, deriv=1, delta=SIM_DT_S).T
+    blocks = None if layout is None else layout.row_start
+
+    def filtered(x: np.ndarray, m: np.ndarray) -> np.ndarray:
+        return np.round(blockwise_matmul(x, m, blocks), COMFORT_DECIMALS)
+
     omega, alpha = states.yaw_rate_radps, states.yaw_accel_radps2
     d = EGO_REAR_AXLE_TO_CENTER_M
-    lon_c = np.round((states.lon_accel_mps2 - omega**2 * d) @ smooth, COMFORT_DECIMALS)
-    lat_c = np.round((states.lat_accel_mps2 + alpha * d) @ smooth, COMFORT_DECIMALS)
-    mag = np.round(np.hypot(states.lon_accel_mps2, states.lat_accel_mps2) @ smooth, COMFORT_DECIMALS)
+    lon_c = filtered(states.lon_accel_mps2 - omega**2 * d, smooth)
+    lat_c = filtered(states.lat_accel_mps2 + alpha * d, smooth)
+    mag = filtered(np.hypot(states.lon_accel_mps2, states.lat_accel_mps2), smooth)
     return {
         ComfortCheck.LON_ACCEL: lon_c,
         ComfortCheck.LAT_ACCEL: lat_c,
-        ComfortCheck.JERK: np.round(mag @ deriv, COMFORT_DECIMALS),
-        ComfortCheck.LON_JERK: np.round(lon_c @ deriv, COMFORT_DECIMALS),
+        ComfortCheck.JERK: filtered(mag, deriv),
+        ComfortCheck.LON_JERK: filtered(lon_c, deriv),
         ComfortCheck.YAW_ACCEL: np.round(alpha, COMFORT_DECIMALS),
         ComfortCheck.YAW_RATE: np.round(omega, COMFORT_DECIMALS),
     }
@@ -97,9 +135,9 @@ _BOUNDS: dict[ComfortCheck, tuple[float, float]] = {
 }
 
 
-def comfort_checks(states: SimulatedStates) -> np.ndarray:
+def comfort_checks(states: SimulatedStates, layout: SceneLayout | None = None) -> np.ndarray:
     """(N, 6) bool: each bound held (strictly, as NAVSIM's ``_within_bound``) over all 41 states."""
-    signals = comfort_signals(states)
+    signals = comfort_signals(states, layout)
     out = np.zeros((len(states), len(ComfortCheck)), dtype=bool)
     for check, (lo, hi) in _BOUNDS.items():
         v = signals[check]
@@ -107,9 +145,9 @@ def comfort_checks(states: SimulatedStates) -> np.ndarray:
     return out
 
 
-def comfort(states: SimulatedStates) -> np.ndarray:
+def comfort(states: SimulatedStates, layout: SceneLayout | None = None) -> np.ndarray:
     """(N,) 1.0 where all six bounds hold, else 0.0 (NAVSIM v1's C)."""
-    return np.asarray(comfort_checks(states).all(axis=-1), dtype=np.float64)
+    return np.asarray(comfort_checks(states, layout).all(axis=-1), dtype=np.float64)
 
 
 # -- oriented boxes ------------------------------------------------------------------------------------------
@@ -165,12 +203,12 @@ _PAIR_BUDGET = 1 << 21  # candidates x agents x states tested in one vectorised 
 class _PairFinder:
     """Finds the (candidate, agent, state) triples whose footprints intersect, for many states at once.
 
-    Broad phase: agents nowhere near the candidates' bounding box at a state are dropped, then bounding
-    circles in float32; the separating-axis test runs in float64 on the surviving triples only. Invalid agent
-    states are moved to infinity, so they need no mask.
+    Broad phase, scene by scene: agents nowhere near the candidates' bounding box at a state are dropped, then
+    bounding circles in float32; the separating-axis test runs in float64 on the surviving triples only.
+    Invalid agent states are moved to infinity, so they need no mask.
     """
 
-    def __init__(self, forecast: AgentForecast) -> None:
+    def __init__(self, forecast: AgentForecast, layout: SceneLayout | None = None) -> None:
         b = forecast.boxes  # (A, T, 5)
         self.boxes = b
         self.half_len = b[..., ForecastColumn.LENGTH] / 2.0  # (A, T)
@@ -179,6 +217,7 @@ class _PairFinder:
         self.reach2 = (self.reach**2).astype(np.float32)
         self.bx = np.where(forecast.valid, b[..., ForecastColumn.X], np.inf).astype(np.float32)
         self.by = np.where(forecast.valid, b[..., ForecastColumn.Y], np.inf).astype(np.float32)
+        self.layout = layout
 
     def pairs(
         self,
@@ -194,13 +233,50 @@ class _PairFinder:
 
         ``cx, cy, h`` (N, J): the candidates' footprint centres and headings, column j tested against the
         agents at state ``t_agent[j]``; ``active`` (N, A) masks the pairs to consider, ``usable`` (N, J) the
-        (candidate, column) cells.
+        (candidate, column) cells. ``rows`` are sorted.
         """
         empty = np.zeros(0, dtype=np.int64)
         if len(rows) == 0 or len(t_agent) == 0:
             return empty, empty, empty
+        if self.layout is None or len(self.layout) == 1:
+            found = [self._near(cx, cy, t_agent, active, rows, usable, 0, len(self.boxes))]
+        else:
+            cut = np.searchsorted(rows, self.layout.row_start).tolist()
+            agent_start = self.layout.agent_start.tolist()
+            found = [
+                self._near(cx, cy, t_agent, active, rows[cut[k] : cut[k + 1]], usable, a0, a1)
+                for k, (a0, a1) in enumerate(zip(agent_start[:-1], agent_start[1:]))
+                if cut[k + 1] > cut[k] and a1 > a0
+            ]
+        if not found:
+            return empty, empty, empty
+        n_idx, a_idx, j_idx = (np.concatenate(parts) for parts in zip(*found))
+        t_idx = t_agent[j_idx]
+        boxes = self.boxes[a_idx, t_idx]
+        hit = boxes_overlap(
+            cx[n_idx, j_idx], cy[n_idx, j_idx], h[n_idx, j_idx], EGO_HALF_LENGTH_M, EGO_HALF_WIDTH_M,
+            boxes[:, ForecastColumn.X], boxes[:, ForecastColumn.Y], boxes[:, ForecastColumn.YAW],
+            self.half_len[a_idx, t_idx], self.half_wid[a_idx, t_idx],
+        )  # fmt: skip
+        return n_idx[hit], a_idx[hit], j_idx[hit]
+
+    def _near(
+        self,
+        cx: np.ndarray,
+        cy: np.ndarray,
+        t_agent: np.ndarray,
+        active: np.ndarray,
+        rows: np.ndarray,
+        usable: np.ndarray | None,
+        a0: int,
+        a1: int,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The broad phase for candidates ``rows`` against agents ``a0:a1`` (one scene): the triples whose
+        bounding circles meet."""
+        empty = np.zeros(0, dtype=np.int64)
         px, py = cx[rows], cy[rows]  # (R, J)
-        bx, by, reach = self.bx[:, t_agent], self.by[:, t_agent], self.reach[:, t_agent]  # (A, J)
+        bx, by = self.bx[a0:a1, t_agent], self.by[a0:a1, t_agent]  # (A, J)
+        reach = self.reach[a0:a1, t_agent]
         alive = (
             (bx >= px.min(axis=0) - reach)
             & (bx <= px.max(axis=0) + reach)
@@ -215,22 +291,13 @@ class _PairFinder:
         b2 = py.astype(np.float32)[:, j_k] - by[a_k, j_k][None]
         np.square(b2, out=b2)
         b1 += b2
+        a_k += a0
         m = b1 <= self.reach2[a_k, t_agent[j_k]][None]
         m &= active[rows][:, a_k]
         if usable is not None:
             m &= usable[rows][:, j_k]
         r_local, k_local = np.nonzero(m)
-        if len(r_local) == 0:
-            return empty, empty, empty
-        n_idx, a_idx, j_idx = rows[r_local], a_k[k_local], j_k[k_local]
-        t_idx = t_agent[j_idx]
-        boxes = self.boxes[a_idx, t_idx]
-        hit = boxes_overlap(
-            cx[n_idx, j_idx], cy[n_idx, j_idx], h[n_idx, j_idx], EGO_HALF_LENGTH_M, EGO_HALF_WIDTH_M,
-            boxes[:, ForecastColumn.X], boxes[:, ForecastColumn.Y], boxes[:, ForecastColumn.YAW],
-            self.half_len[a_idx, t_idx], self.half_wid[a_idx, t_idx],
-        )  # fmt: skip
-        return n_idx[hit], a_idx[hit], j_idx[hit]
+        return rows[r_local], a_k[k_local], j_k[k_local]
 
 
 def _first_per_pair(n_idx: np.ndarray, a_idx: np.ndarray, j_idx: np.ndarray, n_agents: int) -> np.ndarray:
@@ -268,8 +335,23 @@ def initially_overlapping(states: SimulatedStates, forecast: AgentForecast) -> n
 
 
 # -- NC ------------------------------------------------------------------------------------------------------
+def _pairs_to_consider(n: int, a: int, ignored: np.ndarray, layout: SceneLayout | None) -> np.ndarray:
+    """(N, A) bool: the (candidate, agent) pairs of one scene, less the ``ignored`` agents."""
+    active = np.ones((n, a), dtype=bool) if layout is None else layout.own_agents()
+    active[:, ignored] = False
+    return active
+
+
+def _agents_per_scene(a: int, layout: SceneLayout | None) -> int:
+    return a if layout is None else int(np.diff(layout.agent_start).max())
+
+
 def no_at_fault_collision(
-    states: SimulatedStates, forecast: AgentForecast, areas: EgoAreas | None, ignored: np.ndarray
+    states: SimulatedStates,
+    forecast: AgentForecast,
+    areas: EgoAreas | None,
+    ignored: np.ndarray,
+    layout: SceneLayout | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """NC per candidate (1, 0.5 or 0) and the first at-fault collision time in s (inf if none).
 
@@ -284,19 +366,20 @@ def no_at_fault_collision(
 
     Only the first overlap of each (candidate, track) pair can change anything -- an at-fault one scores the
     pair, a not-at-fault one ends it -- so the states are searched all at once (in chunks) and only each
-    pair's first overlap is classified.
+    pair's first overlap is classified. With a ``layout`` the candidates and agents of several scenes are
+    stacked (see :class:`SceneLayout`).
     """
     n, a = len(states), len(forecast)
     nc = np.ones(n)
     first_time = np.full(n, np.inf)
     if a == 0 or n == 0:
         return nc, first_time
-    active = np.ones((n, a), dtype=bool)  # False once a pair is ignored (initial overlap, not-at-fault)
-    active[:, ignored] = False
+    active = _pairs_to_consider(n, a, ignored, layout)  # False once a pair is ignored (initial, not-at-fault)
+    a_scene = _agents_per_scene(a, layout)
     static = forecast.is_static
     speeds = forecast.speeds_mps
     pair_score = np.where(static, NC_SCORE_STATIC, NC_SCORE_AGENT)
-    finder = _PairFinder(forecast)
+    finder = _PairFinder(forecast, layout)
     centres = states.centers()
     cx, cy, h = centres[..., 0], centres[..., 1], states.heading_rad
     n_t = states.x_m.shape[1]
@@ -305,7 +388,7 @@ def no_at_fault_collision(
         rows = np.flatnonzero(nc > NC_SCORE_AGENT)  # a candidate at the lowest score cannot change any more
         if len(rows) == 0:
             break
-        ts = np.arange(t0, min(n_t, t0 + _columns_per_chunk(len(rows), a)))
+        ts = np.arange(t0, min(n_t, t0 + _columns_per_chunk(len(rows), a_scene)))
         t0 = int(ts[-1]) + 1
         n_idx, a_idx, j_idx = finder.pairs(cx[:, ts], cy[:, ts], h[:, ts], ts, active, rows)
         if len(n_idx) == 0:
@@ -343,7 +426,11 @@ def no_at_fault_collision(
 
 # -- TTC -----------------------------------------------------------------------------------------------------
 def time_to_collision(
-    states: SimulatedStates, forecast: AgentForecast, areas: EgoAreas | None, ignored: np.ndarray
+    states: SimulatedStates,
+    forecast: AgentForecast,
+    areas: EgoAreas | None,
+    ignored: np.ndarray,
+    layout: SceneLayout | None = None,
 ) -> np.ndarray:
     """TTC within bound per candidate (1 or 0), NAVSIM's ``_calculate_ttc``.
 
@@ -353,7 +440,8 @@ def time_to_collision(
     leaves the drivable area or is in an intersection -- is not behind (150 degrees); other hits mark the
     track as ignored for that candidate (NAVSIM's ``temp_collided_track_ids``). Without a map only "ahead"
     counts. The (state, push) tests run in NAVSIM's order, all at once (in chunks): only each pair's first hit
-    can matter -- it either fails the candidate or ends the pair.
+    can matter -- it either fails the candidate or ends the pair. ``layout``: as for
+    :func:`no_at_fault_collision`.
     """
     n, a = len(states), len(forecast)
     ttc = np.ones(n)
@@ -364,10 +452,10 @@ def time_to_collision(
     n_states = max(0, n_t - int(offsets.max()))
     t_of = np.repeat(np.arange(n_states), len(offsets))  # (J,) column j: state t_of[j] pushed by k_of[j]
     k_of = np.tile(offsets, n_states)
-    active = np.ones((n, a), dtype=bool)
-    active[:, ignored] = False
+    active = _pairs_to_consider(n, a, ignored, layout)
+    a_scene = _agents_per_scene(a, layout)
     moving = states.speed_mps >= TTC_STOPPED_SPEED_MPS
-    finder = _PairFinder(forecast)
+    finder = _PairFinder(forecast, layout)
     heading = states.heading_rad
     cos_h, sin_h = np.cos(heading), np.sin(heading)
     j0, n_cols = 0, len(t_of)
@@ -375,7 +463,7 @@ def time_to_collision(
         rows = np.flatnonzero(ttc > 0.0)  # a candidate already at 0 is settled
         if len(rows) == 0:
             break
-        js = np.arange(j0, min(n_cols, j0 + _columns_per_chunk(len(rows), a)))
+        js = np.arange(j0, min(n_cols, j0 + _columns_per_chunk(len(rows), a_scene)))
         j0 = int(js[-1]) + 1
         t, k = t_of[js], k_of[js]
         push = states.speed_mps[:, t] * k * SIM_DT_S  # (N, J)
@@ -412,7 +500,11 @@ def time_to_collision(
 def progress_along(states: SimulatedStates, path: Polyline) -> np.ndarray:
     """(N,) raw progress in m: arc length of the final minus the initial footprint centre projected on
     ``path``, clipped at 0 (``_calculate_progress``)."""
-    centres = states.centers()
+    return progress_of_centres(states.centers(), path)
+
+
+def progress_of_centres(centres: np.ndarray, path: Polyline) -> np.ndarray:
+    """:func:`progress_along` from the (N, T, 2) footprint centres."""
     ends = np.stack([centres[:, 0], centres[:, -1]], axis=1)  # (N, 2, 2)
     s, _, _ = path.project(ends)
     return np.clip(s[:, 1] - s[:, 0], 0.0, None)
@@ -424,10 +516,13 @@ def lane_keeping(states: SimulatedStates, centerline: Polyline, areas: EgoAreas)
     Fails when the footprint centre stays more than 0.5 m from the reference centerline for 2 s (20
     consecutive states); states inside an intersection neither count nor reset the run.
     """
-    centres = states.centers()
+    return lane_keeping_of_centres(states.centers(), centerline, areas.center_in_intersection)
+
+
+def lane_keeping_of_centres(centres: np.ndarray, centerline: Polyline, inside: np.ndarray) -> np.ndarray:
+    """:func:`lane_keeping` from the (N, T, 2) footprint centres and (N, T) "in an intersection"."""
     exceed = ~centerline.near_mask(centres, LANE_KEEPING_DEVIATION_M)
     need = int(np.ceil(LANE_KEEPING_WINDOW_S / SIM_DT_S - 1e-9))
-    inside = areas.center_in_intersection
     count = exceed & ~inside  # extends the run
     reset = ~exceed & ~inside  # ends it
     total = np.cumsum(count, axis=1)  # (N, T) states counted so far

@@ -36,6 +36,7 @@ _DENSE_PROJECT_ELEMENTS = 1 << 14  # below this many points x segments Polyline.
 _PROJECT_MARGIN_M = 10.0  # ... else it first searches the segments this close to the points' bounding box
 _DENSE_GRID_CELLS = 1 << 20  # a SegmentGrid with at most this many cells keeps a cell table
 _DENSE_NEAR_ELEMENTS = 1 << 17  # project_near handles fewer points x segments than this in one dense pass
+_GRID_CHUNK_POINTS = 2048  # SegmentGrid.near handles this many points at a time
 
 
 class SortedPoints:
@@ -438,15 +439,34 @@ class SegmentGrid:
         self._u_hi = np.where(self.last, 1.0, np.inf)
 
     def near(
-        self, points: np.ndarray, *, flat_ends: bool = False, line_mask: np.ndarray | None = None
+        self,
+        points: np.ndarray,
+        *,
+        flat_ends: bool = False,
+        line_mask: np.ndarray | None = None,
+        mask_of_point: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(point index, segment index, squared distance) of every (point, segment) pair within the segment's
-        polyline radius, over (P, 2) ``points``; ``line_mask`` (L,) limits the polylines. With ``flat_ends``
-        a point beyond either end of its polyline does not count (as :meth:`Polyline.project_near`)."""
+        polyline radius, over (P, 2) ``points``; ``line_mask`` (L,) limits the polylines -- or, with
+        ``mask_of_point`` (P,), ``line_mask`` is (M, L) and point p may only meet the polylines of row
+        ``mask_of_point[p]``. With ``flat_ends`` a point beyond either end of its polyline does not count (as
+        :meth:`Polyline.project_near`). Pairs come sorted by point, then segment."""
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
         empty = (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros(0))
         if len(pts) == 0 or len(self.cell_keys) == 0:
             return empty
+        if len(pts) > _GRID_CHUNK_POINTS:  # in chunks: the pair arrays stay in cache
+            parts = [
+                self.near(pts[lo : lo + _GRID_CHUNK_POINTS], flat_ends=flat_ends, line_mask=line_mask,
+                          mask_of_point=None if mask_of_point is None else mask_of_point[lo : lo + _GRID_CHUNK_POINTS])
+                for lo in range(0, len(pts), _GRID_CHUNK_POINTS)
+            ]  # fmt: skip
+            offsets = range(0, len(pts), _GRID_CHUNK_POINTS)
+            return (
+                np.concatenate([p_idx + lo for (p_idx, _, _), lo in zip(parts, offsets)]),
+                np.concatenate([seg for _, seg, _ in parts]),
+                np.concatenate([dist2 for _, _, dist2 in parts]),
+            )
         idx = np.floor((pts - self.origin) / self.cell_m)
         inside = np.all((idx >= 0) & (idx < self.n_cells), axis=1)
         p_in = np.flatnonzero(inside)
@@ -461,7 +481,10 @@ class SegmentGrid:
         p_idx = np.repeat(p_in, count)
         seg = self.cell_segs[np.repeat(first_of - (np.cumsum(count) - count), count) + np.arange(len(p_idx))]
         if line_mask is not None and not line_mask.all():
-            keep = line_mask[self.line_of[seg]]
+            if mask_of_point is None:
+                keep = line_mask[self.line_of[seg]]
+            else:
+                keep = line_mask[mask_of_point[p_idx], self.line_of[seg]]
             p_idx, seg = p_idx[keep], seg[keep]
         dx, dy = self._dx[seg], self._dy[seg]
         rel_x = pts[:, 0][p_idx] - self._ax[seg]
@@ -536,19 +559,28 @@ class LaneIndex:
     bounds: np.ndarray  # (L, 4) xmin, ymin, xmax, ymax (world)
     by_id: dict[str, int]
 
+    @cached_property
+    def half_widths(self) -> np.ndarray:
+        """(L,) half the width of each lane."""
+        return np.array([lane.width_m for lane in self.lanes]) / 2.0
+
     def near(self, bbox: tuple[float, float, float, float], margin_m: float = 0.0) -> np.ndarray:
         """Indices of lanes whose bounding box (grown by half the lane width + margin) touches ``bbox``."""
         if len(self.lanes) == 0:
             return np.zeros(0, dtype=np.int64)
-        widths = np.array([lane.width_m for lane in self.lanes]) / 2.0 + margin_m
+        return np.flatnonzero(self.near_mask(np.asarray(bbox, dtype=np.float64)[None], margin_m)[0])
+
+    def near_mask(self, bboxes: np.ndarray, margin_m: float = 0.0) -> np.ndarray:
+        """(B, L) bool: :meth:`near` for each of the (B, 4) boxes (xmin, ymin, xmax, ymax) at once."""
+        widths = self.half_widths + margin_m
         b = self.bounds
-        hit = (
-            (b[:, 2] + widths >= bbox[0])
-            & (b[:, 0] - widths <= bbox[2])
-            & (b[:, 3] + widths >= bbox[1])
-            & (b[:, 1] - widths <= bbox[3])
+        q = np.asarray(bboxes, dtype=np.float64)[:, :, None]  # (B, 4, 1)
+        return (
+            (b[:, 2] + widths >= q[:, 0])
+            & (b[:, 0] - widths <= q[:, 2])
+            & (b[:, 3] + widths >= q[:, 1])
+            & (b[:, 1] - widths <= q[:, 3])
         )
-        return np.flatnonzero(hit)
 
 
 _LANE_INDEX: weakref.WeakKeyDictionary[MapData, LaneIndex] = weakref.WeakKeyDictionary()

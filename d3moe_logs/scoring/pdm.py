@@ -3,7 +3,8 @@
 PDMS = NC * DAC * (5 EP + 5 TTC + 2 C) / 12 (NAVSIM v1's PDM score, ``docs/metrics.md``); DDC and LK (NAVSIM
 v2) are computed and returned beside it but do not enter it. Without a map DAC, DDC and LK are absent -- NaN
 in the arrays, None in :meth:`ScoreResult.as_dicts`, never 1 -- and PDMS is NC * (5 EP + 5 TTC + 2 C) / 12,
-flagged by ``has_map=False``.
+flagged by ``has_map=False``. :func:`score_scenes` scores several scenes of one map in one call (the same
+results, bit for bit, as one :func:`score_trajectories` call per scene).
 
 Ego progress (EP), spelled out because it confuses NAVSIM users: the raw progress of a candidate is how far
 its footprint centre advances along a reference path (the lane centerline ahead of the ego when the map has
@@ -20,6 +21,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,7 +39,7 @@ from d3moe_logs.scoring.constants import (
     TTC_WEIGHT,
 )
 from d3moe_logs.scoring.forecast import AgentForecast, ScorerMode
-from d3moe_logs.scoring.map_areas import EgoAreas, ego_areas
+from d3moe_logs.scoring.map_areas import EgoAreas, ego_areas_of_scenes
 from d3moe_logs.scoring.paths import (
     Polyline,
     lane_reference_path_in_ego_frame,
@@ -45,7 +47,7 @@ from d3moe_logs.scoring.paths import (
     pose_path,
     straight_path,
 )
-from d3moe_logs.scoring.simulate import simulate
+from d3moe_logs.scoring.simulate import SimulatedStates, simulate, simulate_scenes
 
 log = logging.getLogger(__name__)
 
@@ -137,66 +139,134 @@ def score_trajectories(
     no lane centerline is found. ``ep_normaliser_m``: see the module docstring. Vectorised over candidates and
     agents.
     """
-    cand = np.asarray(candidates, dtype=np.float64)
-    if cand.ndim == 2:
-        cand = cand[None]
-    if cand.ndim != 3 or cand.shape[1:] != (TRAJ_STEPS, 3):
-        raise ValueError(f"candidates must have shape (N, {TRAJ_STEPS}, 3), got {cand.shape}")
-    n = cand.shape[0]
-    has_map = map is not None and not map.is_empty
-    world_pose = (
-        ego.world_pose_se2 if world_pose_se2 is None else np.asarray(world_pose_se2, dtype=np.float64)
+    scene = ScoringScene(candidates, ego, forecast, world_pose_se2, reference_poses, ep_normaliser_m)
+    return score_scenes([scene], map=map)[0]
+
+
+@dataclass(frozen=True, eq=False)
+class ScoringScene:
+    """One scene's arguments of :func:`score_trajectories` (all but the map)."""
+
+    candidates: np.ndarray  # (N, 8, 3) or (8, 3)
+    ego: EgoState
+    forecast: AgentForecast
+    world_pose_se2: np.ndarray | None = None
+    reference_poses: np.ndarray | None = None
+    ep_normaliser_m: float | None = None
+
+
+def _stacked_forecast(forecasts: Sequence[AgentForecast]) -> AgentForecast:
+    """The agents of several forecasts in one (the first forecast's mode)."""
+    if len(forecasts) == 1:
+        return forecasts[0]
+    return AgentForecast(
+        boxes=np.concatenate([f.boxes for f in forecasts]),
+        velocities_mps=np.concatenate([f.velocities_mps for f in forecasts]),
+        valid=np.concatenate([f.valid for f in forecasts]),
+        names=tuple(n for f in forecasts for n in f.names),
+        track_ids=tuple(t for f in forecasts for t in f.track_ids),
+        mode=forecasts[0].mode,
+        is_vehicle=np.concatenate([f.is_vehicle for f in forecasts]),
+        is_static=np.concatenate([f.is_static for f in forecasts]),
     )
+
+
+def score_scenes(
+    scenes: Sequence[ScoringScene],
+    *,
+    map: MapData | None = None,  # (shadows the builtin: the converters' keyword)
+) -> list[ScoreResult]:
+    """:func:`score_trajectories` of several scenes on one map at once, one result per scene, each exactly
+    (bit for bit) the one its scene gets alone. Scoring the candidates of many keyframes of a log together
+    saves most of the per-call cost when each has only a few dozen candidates."""
+    cands = []
+    for sc in scenes:
+        cand = np.asarray(sc.candidates, dtype=np.float64)
+        if cand.ndim == 2:
+            cand = cand[None]
+        if cand.ndim != 3 or cand.shape[1:] != (TRAJ_STEPS, 3):
+            raise ValueError(f"candidates must have shape (N, {TRAJ_STEPS}, 3), got {cand.shape}")
+        cands.append(cand)
+    if not scenes:
+        return []
+    row_start = np.concatenate([[0], np.cumsum([len(c) for c in cands])]).astype(np.int64)
+    agent_start = np.concatenate([[0], np.cumsum([len(sc.forecast) for sc in scenes])]).astype(np.int64)
+    layout = metrics.SceneLayout(row_start, agent_start)
+    has_map = map is not None and not map.is_empty
+    world_poses = [
+        sc.ego.world_pose_se2
+        if sc.world_pose_se2 is None
+        else np.asarray(sc.world_pose_se2, dtype=np.float64)
+        for sc in scenes
+    ]
     map_used = map if has_map else None
+    n_total = int(row_start[-1])
 
-    states = simulate(cand, ego)
+    states = simulate_scenes(np.concatenate(cands), [sc.ego for sc in scenes], row_start)
+    forecast = _stacked_forecast([sc.forecast for sc in scenes])
     areas: EgoAreas | None = None
-    if map_used is not None and n > 0:
-        areas = ego_areas(states, map_used, world_pose)
+    if map_used is not None and n_total > 0:
+        areas = ego_areas_of_scenes(states, map_used, np.stack(world_poses), row_start)
     ignored = metrics.initially_overlapping(states, forecast)
-    nc, _ = metrics.no_at_fault_collision(states, forecast, areas, ignored)
-    ttc = metrics.time_to_collision(states, forecast, areas, ignored)
-    comfort = metrics.comfort(states)
-
-    path, lane_path, path_name = _reference_path(map_used, world_pose, reference_poses)
-    progress = metrics.progress_along(states, path)
-
-    nan = np.full(n, np.nan)
-    dac, ddc, lk = nan, nan.copy(), nan.copy()
+    nc_all, _ = metrics.no_at_fault_collision(states, forecast, areas, ignored, layout)
+    ttc_all = metrics.time_to_collision(states, forecast, areas, ignored, layout)
+    comfort_all = metrics.comfort(states, layout)
+    centres = states.centers()
+    dac_all = ddc_all = None
     if areas is not None:
         if areas.has_drivable:
-            dac = metrics.drivable_area_compliance(areas)
+            dac_all = metrics.drivable_area_compliance(areas)
         if areas.has_lanes:
-            ddc = metrics.driving_direction_compliance(states, areas)
-        if lane_path is not None:
-            lk = metrics.lane_keeping(states, lane_path, areas)
+            ddc_all = metrics.driving_direction_compliance(states, areas)
 
-    multiplier = nc * np.where(np.isnan(dac), 1.0, dac)
-    if ep_normaliser_m is None:
-        normaliser = float(np.max(progress * multiplier)) if n else 0.0
-    else:
-        normaliser = float(ep_normaliser_m)
-    if normaliser > PROGRESS_DISTANCE_THRESHOLD_M:
-        ep = np.clip(progress / normaliser, 0.0, 1.0)
-    else:
-        ep = np.ones(n)
-    weights = PROGRESS_WEIGHT + TTC_WEIGHT + COMFORT_WEIGHT
-    pdms = multiplier * (PROGRESS_WEIGHT * ep + TTC_WEIGHT * ttc + COMFORT_WEIGHT * comfort) / weights
-    return ScoreResult(
-        nc=nc,
-        dac=dac,
-        ddc=ddc,
-        lk=lk,
-        ep=ep,
-        ttc=ttc,
-        comfort=comfort,
-        pdms=pdms,
-        progress_m=progress,
-        ep_normaliser_m=normaliser,
-        has_map=has_map,
-        progress_reference=path_name,
-        mode=forecast.mode,
-    )
+    out = []
+    for k, sc in enumerate(scenes):
+        rows = slice(int(row_start[k]), int(row_start[k + 1]))
+        n = rows.stop - rows.start
+        path, lane_path, path_name = _reference_path(map_used, world_poses[k], sc.reference_poses)
+        progress = metrics.progress_of_centres(centres[rows], path)
+        nc, ttc, comfort = nc_all[rows], ttc_all[rows], comfort_all[rows]
+        nan = np.full(n, np.nan)
+        dac, ddc, lk = nan, nan.copy(), nan.copy()
+        if areas is not None and n > 0:
+            if dac_all is not None:
+                dac = dac_all[rows]
+            if ddc_all is not None and areas.scene_has_lanes[k]:
+                ddc = ddc_all[rows]
+            if lane_path is not None:
+                lk = metrics.lane_keeping_of_centres(
+                    centres[rows], lane_path, areas.center_in_intersection[rows]
+                )
+
+        multiplier = nc * np.where(np.isnan(dac), 1.0, dac)
+        if sc.ep_normaliser_m is None:
+            normaliser = float(np.max(progress * multiplier)) if n else 0.0
+        else:
+            normaliser = float(sc.ep_normaliser_m)
+        if normaliser > PROGRESS_DISTANCE_THRESHOLD_M:
+            ep = np.clip(progress / normaliser, 0.0, 1.0)
+        else:
+            ep = np.ones(n)
+        weights = PROGRESS_WEIGHT + TTC_WEIGHT + COMFORT_WEIGHT
+        pdms = multiplier * (PROGRESS_WEIGHT * ep + TTC_WEIGHT * ttc + COMFORT_WEIGHT * comfort) / weights
+        out.append(
+            ScoreResult(
+                nc=nc,
+                dac=dac,
+                ddc=ddc,
+                lk=lk,
+                ep=ep,
+                ttc=ttc,
+                comfort=comfort,
+                pdms=pdms,
+                progress_m=progress,
+                ep_normaliser_m=normaliser,
+                has_map=has_map,
+                progress_reference=path_name,
+                mode=sc.forecast.mode,
+            )
+        )
+    return out
 
 
 def raw_progress(
@@ -212,9 +282,23 @@ def raw_progress(
     cand = np.asarray(candidates, dtype=np.float64)
     if cand.ndim == 2:
         cand = cand[None]
+    return raw_progress_of_states(
+        simulate(cand, ego), ego, map=map, world_pose_se2=world_pose_se2, reference_poses=reference_poses
+    )
+
+
+def raw_progress_of_states(
+    states: SimulatedStates,
+    ego: EgoState,
+    *,
+    map: MapData | None = None,  # (shadows the builtin: the converters' keyword)
+    world_pose_se2: np.ndarray | None = None,
+    reference_poses: np.ndarray | None = None,
+) -> np.ndarray:
+    """:func:`raw_progress` of candidates already simulated (``simulate(candidates, ego)``)."""
     world_pose = (
         ego.world_pose_se2 if world_pose_se2 is None else np.asarray(world_pose_se2, dtype=np.float64)
     )
     map_used = map if map is not None and not map.is_empty else None
     path, _, _ = _reference_path(map_used, world_pose, reference_poses)
-    return metrics.progress_along(simulate(cand, ego), path)
+    return metrics.progress_along(states, path)

@@ -201,36 +201,64 @@ def _initial_dynamics(ego: EgoState) -> tuple[np.ndarray, np.ndarray]:
     return v0, a0
 
 
+def _initial_yaw_rate(v0: np.ndarray, a0: np.ndarray) -> float:
+    """The yaw rate the heading interpolant starts with: that of the current velocity (0 below 1 m/s)."""
+    speed0 = float(np.hypot(v0[0], v0[1]))
+    if speed0 > HEADING_BLEND_HIGH_MPS:
+        return float(np.clip((v0[0] * a0[1] - v0[1] * a0[0]) / speed0**2, -1.0, 1.0))
+    return 0.0
+
+
+def blockwise_matmul(x: np.ndarray, m: np.ndarray, row_start: np.ndarray | None) -> np.ndarray:
+    """``x @ m``, one product per block of rows ``row_start[k]:row_start[k + 1]`` (None: one block).
+
+    BLAS rounds a row's product differently depending on how many rows share the call, so rows of several
+    scenes stacked together are multiplied scene by scene: each gets the bits it gets when scored alone.
+    """
+    if row_start is None or len(row_start) <= 2:
+        return x @ m
+    out = np.empty((x.shape[0], m.shape[1]))
+    for lo, hi in zip(row_start[:-1].tolist(), row_start[1:].tolist()):
+        if hi > lo:
+            out[lo:hi] = x[lo:hi] @ m
+    return out
+
+
 def simulate(candidates: np.ndarray, ego: EgoState) -> SimulatedStates:
     """Simulate (N, 8, 3) ego-frame candidates from the ego's current state; see the module docstring."""
     cand = np.asarray(candidates, dtype=np.float64)
     if cand.ndim != 3 or cand.shape[1:] != (TRAJ_STEPS, 3):
         raise ValueError(f"candidates must have shape (N, {TRAJ_STEPS}, 3), got {cand.shape}")
+    return simulate_scenes(cand, [ego], np.array([0, cand.shape[0]]))
+
+
+def simulate_scenes(candidates: np.ndarray, egos: list[EgoState], row_start: np.ndarray) -> SimulatedStates:
+    """:func:`simulate` for the candidates of several scenes stacked: rows ``row_start[k]:row_start[k + 1]``
+    start from ``egos[k]``. Every row is bit for bit what :func:`simulate` gives for its scene alone."""
+    cand = np.asarray(candidates, dtype=np.float64)
     n = cand.shape[0]
     op = min_jerk_operator()  # (4, 41, 11)
     n_in = op.shape[2]
     op_flat = op.reshape(-1, n_in).T  # (11, 4 * 41)
-    v0, a0 = _initial_dynamics(ego)
+    sizes = np.diff(row_start)
+    dynamics = [_initial_dynamics(ego) for ego in egos]
+    v0 = np.repeat(np.array([v for v, _ in dynamics]).reshape(-1, 2), sizes, axis=0)  # (N, 2) per row
+    a0 = np.repeat(np.array([a for _, a in dynamics]).reshape(-1, 2), sizes, axis=0)
+    yaw_rate0 = np.repeat(np.array([_initial_yaw_rate(v, a) for v, a in dynamics]), sizes)[:, None]
     zeros = np.zeros((n, 1))
 
-    def axis(values: np.ndarray, vel0: float, acc0: float) -> np.ndarray:
-        inputs = np.concatenate(
-            [zeros, values, np.full((n, 1), vel0), np.full((n, 1), acc0)], axis=1
-        )  # (N, 11)
-        out = inputs @ op_flat  # (N, 4 * 41)
+    def axis(values: np.ndarray, vel0: np.ndarray, acc0: np.ndarray) -> np.ndarray:
+        inputs = np.concatenate([zeros, values, vel0, acc0], axis=1)  # (N, 11)
+        out = blockwise_matmul(inputs, op_flat, row_start)  # (N, 4 * 41)
         return out.reshape(n, 4, op.shape[1]).transpose(1, 0, 2)  # (4, N, 41): value, velocity, accel., jerk
 
-    px = axis(cand[:, :, 0], float(v0[0]), float(a0[0]))
-    py = axis(cand[:, :, 1], float(v0[1]), float(a0[1]))
+    px = axis(cand[:, :, 0], v0[:, 0:1], a0[:, 0:1])
+    py = axis(cand[:, :, 1], v0[:, 1:2], a0[:, 1:2])
     speed = np.hypot(px[1], py[1])
 
     # heading: interpolate the pose headings (unwrapped, the current heading is 0) ...
     pose_heading = np.unwrap(np.concatenate([zeros, cand[:, :, 2]], axis=1), axis=1)
-    speed0 = float(np.hypot(v0[0], v0[1]))
-    yaw_rate0 = 0.0
-    if speed0 > HEADING_BLEND_HIGH_MPS:
-        yaw_rate0 = float(np.clip((v0[0] * a0[1] - v0[1] * a0[0]) / speed0**2, -1.0, 1.0))
-    h_interp = axis(pose_heading[:, 1:], yaw_rate0, 0.0)[0]
+    h_interp = axis(pose_heading[:, 1:], yaw_rate0, zeros)[0]
     # ... and replace it by the direction of travel once the car moves
     travel = np.arctan2(py[1], px[1])
     reversing = (np.cos(h_interp) * px[1] + np.sin(h_interp) * py[1]) < 0.0
@@ -248,8 +276,12 @@ def simulate(candidates: np.ndarray, ego: EgoState) -> SimulatedStates:
         return -s * v + c * u
 
     nt = heading.shape[1]
-    yaw_rate = heading @ savgol_matrix(nt, *YAW_RATE_SAVGOL, deriv=1, delta=SIM_DT_S).T
-    yaw_accel = heading @ savgol_matrix(nt, *YAW_ACCEL_SAVGOL, deriv=2, delta=SIM_DT_S).T
+    yaw_rate = blockwise_matmul(
+        heading, savgol_matrix(nt, *YAW_RATE_SAVGOL, deriv=1, delta=SIM_DT_S).T, row_start
+    )
+    yaw_accel = blockwise_matmul(
+        heading, savgol_matrix(nt, *YAW_ACCEL_SAVGOL, deriv=2, delta=SIM_DT_S).T, row_start
+    )
     return SimulatedStates(
         x_m=px[0],
         y_m=py[0],
@@ -270,7 +302,9 @@ __all__ = [
     "CornerIndex",
     "SimulatedStates",
     "footprint_corners",
+    "blockwise_matmul",
     "min_jerk_operator",
     "simulate",
+    "simulate_scenes",
     "smoothstep",
 ]

@@ -636,3 +636,45 @@ def test_raw_progress_is_the_progress_the_scorer_reports() -> None:
         r = score_trajectories(cands, ego, causal_forecast(_SCENE_AGENTS), map=road, reference_poses=cands[0])
         p = raw_progress(cands, ego, map=road, reference_poses=cands[0])
         np.testing.assert_array_equal(p, r.progress_m)
+
+
+def test_scenes_scored_together_equal_each_scored_alone(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """score_scenes (the style pool's batched path) gives every scene exactly what score_trajectories gives it."""
+    from d3moe_converters.navsim import NavsimSource
+    from d3moe_converters.navsim.mapping import frame_to_contract
+    from d3moe_logs.maps import load_map
+    from d3moe_logs.records import Agents
+    from d3moe_logs.scoring.pdm import ScoringScene, score_scenes
+    from d3moe_logs.synth import SynthConfig, write_navsim_world
+
+    rep = write_navsim_world(tmp_path, SynthConfig(logs=1, frames=60, seed=9, cameras=("CAM_F0",), image_size=(64, 36)))
+    name = rep.log_names[0]
+    frames = [frame_to_contract(f) for f in NavsimSource(tmp_path, "synth").load_frames(name)]
+    m = load_map(tmp_path / "maps" / f"{name}.geojson")
+    rng = np.random.default_rng(5)
+    t = 0.5 * np.arange(1, 9)
+    scenes = []
+    for i, n in enumerate([5, 0, 31, 1, 64, 7]):
+        f = frames[8 * i + 2]
+        agents = f.agents if (f.agents is not None and i != 3) else Agents.empty(f.log_time_ns)
+        v = float(np.hypot(*f.ego.velocity_mps))
+        cand = np.zeros((n, 8, 3))
+        cand[:, :, 0] = (v * rng.uniform(0.5, 1.5, (n, 1))) * t
+        cand[:, :, 1] = rng.uniform(-0.4, 0.4, (n, 1)) * t**2
+        cand[:, :, 2] = np.arctan2(2 * cand[:, :, 1], np.maximum(cand[:, :, 0], 1e-3))
+        if i == 2:  # the oracle forecast and a reference drive
+            future = [(g.ego, g.agents) for g in frames[8 * i + 3 : 8 * i + 11] if g.agents is not None]
+            forecast = oracle_forecast(agents, f.ego, future)
+        else:
+            forecast = causal_forecast(agents)
+        scenes.append(ScoringScene(cand, f.ego, forecast, None, cand[0] if n else None, None if i % 2 else 12.0))
+    for map_data in (m, None):
+        together = score_scenes(scenes, map=map_data)
+        for sc, got in zip(scenes, together):
+            alone = score_trajectories(
+                sc.candidates, sc.ego, sc.forecast, map=map_data, reference_poses=sc.reference_poses, ep_normaliser_m=sc.ep_normaliser_m
+            )
+            for key in ("nc", "dac", "ddc", "lk", "ep", "ttc", "comfort", "pdms", "progress_m"):
+                assert np.array_equal(getattr(alone, key), getattr(got, key), equal_nan=True), key
+            assert alone.ep_normaliser_m == got.ep_normaliser_m and alone.progress_reference == got.progress_reference
+        assert any(len(r) and np.nanmin(r.pdms) < np.nanmax(r.pdms) for r in together)  # the scenes are not trivial

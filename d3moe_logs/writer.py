@@ -2,7 +2,9 @@
 
 A path target is written to a temporary file beside it and renamed into place only when the ``with``
 block ends without an exception (a crash or Ctrl-C leaves nothing under the target name). A stream target
-(e.g. ``io.BytesIO`` in tests) is written directly.
+(e.g. ``io.BytesIO`` in tests) is written directly. The MCAP records are written by
+:class:`d3moe_logs.mcap_writer.ChunkedWriter`: the mcap library's file, byte for byte, with chunk compression
+in a worker thread beside the caller.
 """
 
 from __future__ import annotations
@@ -14,11 +16,11 @@ from types import TracebackType
 from typing import IO, Any
 
 from google.protobuf.message import Message as ProtoMessage
-from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 
 from d3moe_logs.atomic import default_file_mode
 from d3moe_logs.contract import METADATA_NAME
+from d3moe_logs.mcap_writer import ChunkedWriter
 from d3moe_logs.metadata import LogMetadata
 from d3moe_logs.records import encode
 from d3moe_logs.schemas import JSON_SCHEMAS, schema_bytes
@@ -29,7 +31,9 @@ PROFILE = ""  # not a ROS profile: our own channels are protobuf + JSON
 class MessageSink:
     """The contract-level calls shared by every writer, built on its ``schema_id``/``channel_id``/``write``."""
 
-    _proto_schema_data: dict[str, bytes]
+    def __init__(self) -> None:
+        self._proto_schema_data: dict[str, bytes] = {}
+        self._topic_channels: dict[tuple[str, str], int] = {}  # (topic, schema name) -> channel id
 
     def schema_id(self, name: str, encoding: str, data: bytes) -> int:
         raise NotImplementedError
@@ -41,17 +45,23 @@ class MessageSink:
         raise NotImplementedError
 
     def json_channel(self, topic: str, schema_name: str) -> int:
-        sid = self.schema_id(schema_name, "jsonschema", schema_bytes(schema_name))
-        return self.channel_id(topic, sid, "json")
+        cid = self._topic_channels.get((topic, schema_name))
+        if cid is None:
+            sid = self.schema_id(schema_name, "jsonschema", schema_bytes(schema_name))
+            cid = self._topic_channels[(topic, schema_name)] = self.channel_id(topic, sid, "json")
+        return cid
 
     def proto_channel(self, topic: str, message_type: type[ProtoMessage]) -> int:
         full_name = message_type.DESCRIPTOR.full_name
-        data = self._proto_schema_data.get(full_name)
-        if data is None:
-            data = build_file_descriptor_set(message_type).SerializeToString()
-            self._proto_schema_data[full_name] = data
-        sid = self.schema_id(full_name, "protobuf", data)
-        return self.channel_id(topic, sid, "protobuf")
+        cid = self._topic_channels.get((topic, full_name))
+        if cid is None:
+            data = self._proto_schema_data.get(full_name)
+            if data is None:
+                data = build_file_descriptor_set(message_type).SerializeToString()
+                self._proto_schema_data[full_name] = data
+            sid = self.schema_id(full_name, "protobuf", data)
+            cid = self._topic_channels[(topic, full_name)] = self.channel_id(topic, sid, "protobuf")
+        return cid
 
     def write_json(self, topic: str, schema_name: str, record: Any, *, log_time_ns: int, publish_time_ns: int | None = None) -> None:
         if schema_name not in JSON_SCHEMAS:
@@ -79,19 +89,17 @@ class LogWriter(MessageSink):
         compression: str = "zstd",
         profile: str = PROFILE,
     ) -> None:
+        super().__init__()
         self._target = target
         self._metadata = metadata
         self._chunk_size = chunk_size
-        self._compression = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[
-            compression
-        ]
+        self._compression = {"zstd": "zstd", "lz4": "lz4", "none": ""}[compression]
         self._profile = profile
         self._tmp_path: Path | None = None
         self._stream: IO[bytes] | None = None
-        self._writer: Writer | None = None
+        self._writer: ChunkedWriter | None = None
         self._schemas: dict[tuple[str, str, bytes], int] = {}
         self._channels: dict[tuple[str, int, str, tuple[tuple[str, str], ...]], int] = {}
-        self._proto_schema_data: dict[str, bytes] = {}
         self.messages_written = 0
         self.bytes_in_messages = 0
 
@@ -105,7 +113,7 @@ class LogWriter(MessageSink):
             self._stream = os.fdopen(fd, "wb")
         else:
             self._stream = self._target
-        self._writer = Writer(self._stream, chunk_size=self._chunk_size, compression=self._compression)
+        self._writer = ChunkedWriter(self._stream, chunk_size=self._chunk_size, compression=self._compression)
         self._writer.start(profile=self._profile, library="d3moe-logs")
         if self._metadata is not None:
             self._writer.add_metadata(METADATA_NAME, self._metadata.to_record())
@@ -121,19 +129,25 @@ class LogWriter(MessageSink):
 
     def close(self) -> None:
         assert self._writer is not None and self._stream is not None
-        self._writer.finish()
-        if self._tmp_path is not None:
-            self._stream.flush()
-            os.fsync(self._stream.fileno())
-            # mkstemp makes the file 0600; give it the mode an ordinary open() would (0666 less the umask).
-            os.fchmod(self._stream.fileno(), default_file_mode())
-            self._stream.close()
-            os.replace(self._tmp_path, Path(self._target))  # type: ignore[arg-type]
-            self._tmp_path = None
+        try:
+            self._writer.finish()
+            if self._tmp_path is not None:
+                self._stream.flush()
+                os.fsync(self._stream.fileno())
+                # mkstemp makes the file 0600; give it the mode an ordinary open() would (0666 less the umask).
+                os.fchmod(self._stream.fileno(), default_file_mode())
+                self._stream.close()
+                os.replace(self._tmp_path, Path(self._target))  # type: ignore[arg-type]
+                self._tmp_path = None
+        except BaseException:
+            self.abort()  # e.g. a full disk: no partial file under either name
+            raise
         self._writer = None
 
     def abort(self) -> None:
         """Drop everything written; the target is left as it was."""
+        if self._writer is not None:
+            self._writer.close()
         if self._tmp_path is not None:
             try:
                 if self._stream is not None:
@@ -144,7 +158,7 @@ class LogWriter(MessageSink):
         self._writer = None
 
     @property
-    def _w(self) -> Writer:
+    def _w(self) -> ChunkedWriter:
         if self._writer is None:
             raise RuntimeError("LogWriter is not open; use it as a context manager")
         return self._writer

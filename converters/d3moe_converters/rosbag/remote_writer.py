@@ -69,6 +69,7 @@ class RemoteLogWriter(MessageSink):
     """Same calls as ``LogWriter`` (as a context manager); the writing happens in a child process."""
 
     def __init__(self, target: str | Path, *, metadata: LogMetadata | None, compression: str = "zstd") -> None:
+        super().__init__()
         self._target = str(target)
         ctx = mp.get_context("fork")
         self._conn, child = ctx.Pipe()
@@ -79,7 +80,6 @@ class RemoteLogWriter(MessageSink):
         self._pending = 0
         self._schemas: dict[tuple[str, str, bytes], int] = {}
         self._channels: dict[tuple[str, int, str, tuple[tuple[str, str], ...]], int] = {}
-        self._proto_schema_data: dict[str, bytes] = {}
         self._closed = False
         self.messages_written = 0
         self.bytes_in_messages = 0

@@ -1,0 +1,325 @@
+"""An MCAP writer that compresses chunks beside the caller.
+
+``mcap.writer.Writer`` (the mcap library's) frames every message through a dataclass and a seeking
+``BytesIO``, and compresses each full chunk in the calling thread. For image-heavy logs the compression is
+most of the work and the framing most of the rest, so a converter's own work waits on both.
+:class:`ChunkedWriter` takes the same calls and writes the same file, byte for byte (the library's defaults:
+chunk, message, attachment and metadata indexes, statistics, summary offsets, chunk and summary CRCs, no
+data-section CRC; ``test_chunked_writer_writes_what_the_library_writes``), but
+
+- a message record is framed with one ``struct.pack`` into a ``bytearray`` (the record layout of the MCAP
+  specification: opcode, length, channel id, sequence, log time, publish time, data);
+- a full chunk is compressed and checksummed in a worker thread (zstd, lz4 and CRC32 release the GIL) while
+  the next chunk fills; chunks are written in order, at most ``max_pending`` of them wait, so memory stays
+  at a few chunks.
+
+Every other record is serialised by the mcap library's own record classes.
+"""
+
+from __future__ import annotations
+
+import struct
+import zlib
+from collections import defaultdict, deque
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import IO
+
+from mcap.data_stream import RecordBuilder
+from mcap.opcode import Opcode
+from mcap.records import (
+    Attachment,
+    AttachmentIndex,
+    Channel,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Header,
+    MessageIndex,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+    SummaryOffset,
+)
+
+MAGIC = b"\x89MCAP0\r\n"
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, sequence, log time, publish time
+_MESSAGE_FIXED = _MESSAGE_HEAD.size - 9  # the record's own bytes before the data
+_CHUNK_HEAD = struct.Struct("<QQQI")  # message start time, end time, uncompressed size, uncompressed CRC
+COMPRESSIONS = ("zstd", "lz4", "")
+
+
+def _compress(data: bytearray, compression: str) -> tuple[bytes, int]:
+    """(compressed bytes, CRC32 of the uncompressed bytes): the worker thread's job."""
+    crc = zlib.crc32(data)
+    if compression == "zstd":
+        import zstandard
+
+        return zstandard.compress(data), crc
+    if compression == "lz4":
+        import lz4.frame  # type: ignore[import-not-found, unused-ignore]
+
+        return lz4.frame.compress(data), crc
+    return bytes(data), crc
+
+
+@dataclass
+class _Chunk:
+    """A chunk being filled: its records, message time range and per-channel message index."""
+
+    data: bytearray = field(default_factory=bytearray)
+    messages: int = 0
+    start_time: int = 0
+    end_time: int = 0
+    index: dict[int, list[tuple[int, int]]] = field(default_factory=dict)
+
+
+@dataclass
+class _Pending:
+    """A full chunk whose compression runs in the worker."""
+
+    chunk: _Chunk
+    result: Future[tuple[bytes, int]]
+
+
+class ChunkedWriter:
+    """Writes one MCAP file to ``stream``: ``start``, registrations and messages, ``finish``.
+
+    The calls and their meaning are those of ``mcap.writer.Writer`` (ids are 1, 2, ... in registration order).
+    ``finish`` does not close the stream. Call ``close`` (or ``finish``) to stop the worker thread.
+    """
+
+    def __init__(
+        self, stream: IO[bytes], *, chunk_size: int = 1024 * 1024, compression: str = "zstd", max_pending: int = 2
+    ) -> None:
+        if compression not in COMPRESSIONS:
+            raise ValueError(f"compression must be one of {COMPRESSIONS}, got {compression!r}")
+        self._stream = stream
+        self._pos = stream.tell() if stream.seekable() else 0
+        self._chunk_size = chunk_size
+        self._compression = compression
+        self._max_pending = max(1, max_pending)
+        self._chunk = _Chunk()
+        self._pending: deque[_Pending] = deque()
+        self._pool: ThreadPoolExecutor | None = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mcap-chunk")
+        self._schemas: list[Schema] = []
+        self._channels: list[Channel] = []
+        self._chunk_indexes: list[ChunkIndex] = []
+        self._attachment_indexes: list[AttachmentIndex] = []
+        self._metadata_indexes: list[MetadataIndex] = []
+        self._counts: defaultdict[int, int] = defaultdict(int)
+        self._messages = 0
+        self._start_time = 0
+        self._end_time = 0
+        self._chunks = 0
+        self._attachments = 0
+        self._metadata = 0
+
+    # -- output ------------------------------------------------------------------------------------
+    def _out(self, data: bytes | bytearray | memoryview) -> None:
+        self._stream.write(data)
+        self._pos += len(data)
+
+    def _record(self, *records: Header | Schema | Channel | Attachment | Metadata | DataEnd) -> int:
+        """Write records outside any chunk; returns the length written."""
+        rb = RecordBuilder()
+        for r in records:
+            r.write(rb)
+        data = rb.end()
+        self._out(data)
+        return len(data)
+
+    # -- lifecycle ---------------------------------------------------------------------------------
+    def start(self, profile: str = "", library: str = "") -> None:
+        self._out(MAGIC)
+        self._record(Header(profile=profile, library=library))
+
+    def close(self) -> None:
+        """Stop the worker thread (what is not yet written is dropped)."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+
+    def finish(self) -> None:
+        """Write the last chunk, the summary and the footer; the stream stays open."""
+        self._seal()
+        self._write_pending(0)
+        self.close()
+        self._record(DataEnd(data_section_crc=0))
+        summary_start = self._pos
+        summary = RecordBuilder()
+        offsets: list[SummaryOffset] = []
+
+        def group(opcode: Opcode, records: list[Schema] | list[Channel] | list[Statistics] | list[ChunkIndex]
+                  | list[AttachmentIndex] | list[MetadataIndex]) -> None:
+            begin = summary.count
+            for r in records:
+                r.write(summary)
+            offsets.append(SummaryOffset(group_opcode=opcode, group_start=summary_start + begin, group_length=summary.count - begin))
+
+        stats = Statistics(
+            attachment_count=self._attachments,
+            channel_count=len(self._channels),
+            channel_message_counts=self._counts,
+            chunk_count=self._chunks,
+            message_count=self._messages,
+            metadata_count=self._metadata,
+            message_start_time=self._start_time,
+            message_end_time=self._end_time,
+            schema_count=len(self._schemas),
+        )
+        group(Opcode.SCHEMA, self._schemas)
+        group(Opcode.CHANNEL, self._channels)
+        group(Opcode.STATISTICS, [stats])
+        group(Opcode.CHUNK_INDEX, self._chunk_indexes)
+        group(Opcode.ATTACHMENT_INDEX, self._attachment_indexes)
+        group(Opcode.METADATA_INDEX, self._metadata_indexes)
+        summary_offset_start = summary_start + summary.count
+        for o in offsets:
+            o.write(summary)
+        data = summary.end()
+        footer_start = 0 if not data else summary_start
+        crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 20, footer_start, summary_offset_start), zlib.crc32(data))
+        self._out(data)
+        rb = RecordBuilder()
+        Footer(summary_start=footer_start, summary_offset_start=summary_offset_start, summary_crc=crc).write(rb)
+        self._out(rb.end())
+        self._out(MAGIC)
+
+    # -- registration ------------------------------------------------------------------------------
+    def register_schema(self, name: str, encoding: str, data: bytes) -> int:
+        schema = Schema(id=len(self._schemas) + 1, data=data, encoding=encoding, name=name)
+        self._schemas.append(schema)
+        self._add_to_chunk(schema)
+        return schema.id
+
+    def register_channel(self, topic: str, message_encoding: str, schema_id: int, metadata: dict[str, str] | None = None) -> int:
+        channel = Channel(
+            id=len(self._channels) + 1,
+            topic=topic,
+            message_encoding=message_encoding,
+            schema_id=schema_id,
+            metadata=dict(metadata or {}),
+        )
+        self._channels.append(channel)
+        self._add_to_chunk(channel)
+        return channel.id
+
+    def _add_to_chunk(self, record: Schema | Channel) -> None:
+        rb = RecordBuilder()
+        record.write(rb)
+        self._chunk.data += rb.end()
+        self._maybe_seal()
+
+    # -- messages ----------------------------------------------------------------------------------
+    def add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0) -> None:
+        if self._messages == 0:
+            self._start_time = log_time
+        elif log_time < self._start_time:
+            self._start_time = log_time
+        if log_time > self._end_time:
+            self._end_time = log_time
+        self._counts[channel_id] += 1
+        self._messages += 1
+        chunk = self._chunk
+        if chunk.messages == 0:
+            chunk.start_time = chunk.end_time = log_time
+        else:
+            if log_time < chunk.start_time:
+                chunk.start_time = log_time
+            if log_time > chunk.end_time:
+                chunk.end_time = log_time
+        chunk.messages += 1
+        entries = chunk.index.get(channel_id)
+        if entries is None:
+            entries = chunk.index[channel_id] = []
+        buf = chunk.data
+        entries.append((log_time, len(buf)))
+        buf += _MESSAGE_HEAD.pack(Opcode.MESSAGE, _MESSAGE_FIXED + len(data), channel_id, sequence, log_time, publish_time)
+        buf += data
+        if len(buf) > self._chunk_size:
+            self._seal()
+
+    def add_attachment(self, create_time: int, log_time: int, name: str, media_type: str, data: bytes) -> None:
+        self._write_pending(0)  # the records in the order the library writes them: finished chunks first
+        offset = self._pos
+        self._attachments += 1
+        length = self._record(Attachment(create_time=create_time, log_time=log_time, name=name, media_type=media_type, data=data))
+        self._attachment_indexes.append(
+            AttachmentIndex(
+                offset=offset,
+                length=length,
+                create_time=create_time,
+                log_time=log_time,
+                data_size=len(data),
+                name=name,
+                media_type=media_type,
+            )
+        )
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        self._write_pending(0)
+        offset = self._pos
+        self._metadata += 1
+        length = self._record(Metadata(name=name, metadata=data))
+        self._metadata_indexes.append(MetadataIndex(offset=offset, length=length, name=name))
+
+    # -- chunks ------------------------------------------------------------------------------------
+    def _maybe_seal(self) -> None:
+        if len(self._chunk.data) > self._chunk_size:
+            self._seal()
+
+    def _seal(self) -> None:
+        """Hand the chunk being filled to the worker (a chunk without messages is kept, as the library does)."""
+        chunk = self._chunk
+        if chunk.messages == 0:
+            return
+        if self._pool is None:
+            raise RuntimeError("the MCAP writer is closed")
+        self._write_pending(self._max_pending - 1)
+        self._pending.append(_Pending(chunk, self._pool.submit(_compress, chunk.data, self._compression)))
+        self._chunk = _Chunk()
+        self._chunks += 1
+
+    def _write_pending(self, keep: int) -> None:
+        """Write finished chunks, oldest first, until at most ``keep`` wait (waiting for their compression)."""
+        while len(self._pending) > keep:
+            p = self._pending.popleft()
+            compressed, crc = p.result.result()  # re-raises what failed in the worker
+            self._write_chunk(p.chunk, compressed, crc)
+
+    def _write_chunk(self, chunk: _Chunk, compressed: bytes, crc: int) -> None:
+        start = self._pos
+        kind = self._compression.encode()
+        body = _CHUNK_HEAD.size + 4 + len(kind) + 8 + len(compressed)
+        self._out(
+            struct.pack("<BQ", Opcode.CHUNK, body)
+            + _CHUNK_HEAD.pack(chunk.start_time, chunk.end_time, len(chunk.data), crc)
+            + struct.pack("<I", len(kind))
+            + kind
+            + struct.pack("<Q", len(compressed))
+        )
+        self._out(compressed)
+        chunk_length = self._pos - start
+        index_start = self._pos
+        rb = RecordBuilder()
+        offsets: dict[int, int] = {}
+        for channel_id, entries in chunk.index.items():
+            offsets[channel_id] = index_start + rb.count
+            MessageIndex(channel_id=channel_id, records=entries).write(rb)
+        data = rb.end()
+        self._out(data)
+        self._chunk_indexes.append(
+            ChunkIndex(
+                message_start_time=chunk.start_time,
+                message_end_time=chunk.end_time,
+                chunk_start_offset=start,
+                chunk_length=chunk_length,
+                message_index_offsets=offsets,
+                message_index_length=len(data),
+                compression=self._compression,
+                compressed_size=len(compressed),
+                uncompressed_size=len(chunk.data),
+            )
+        )

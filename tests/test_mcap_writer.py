@@ -1,0 +1,114 @@
+"""ChunkedWriter writes what the mcap library's Writer writes, byte for byte, for the same calls."""
+
+from __future__ import annotations
+
+import io
+import random
+from typing import Any
+
+import pytest
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
+
+from d3moe_logs.mcap_writer import ChunkedWriter
+
+
+def _calls(seed: int) -> list[tuple[Any, ...]]:
+    """A random mix of registrations, messages (out of time order too), attachments and metadata."""
+    rnd = random.Random(seed)
+    calls: list[tuple[Any, ...]] = [("metadata", "first", {"a": "b"})]
+    channels = 0
+    for i in range(300):
+        r = rnd.random()
+        if r < 0.03 or channels == 0:
+            calls.append(("schema", f"s{i}", "jsonschema", rnd.randbytes(rnd.randrange(60))))
+            calls.append(("channel", f"/t{i}", "json", 1, {"k": str(i)} if rnd.random() < 0.5 else {}))
+            channels += 1
+        elif r < 0.05:
+            calls.append(("attachment", i, 10 * i, f"a{i}.bin", "application/octet-stream", rnd.randbytes(rnd.randrange(3000))))
+        elif r < 0.06:
+            calls.append(("metadata", f"m{i}", {"i": str(i)}))
+        else:
+            t = rnd.randrange(10**12)
+            data = bytes(rnd.randrange(4) for _ in range(rnd.randrange(4000)))  # compressible
+            calls.append(("message", rnd.randrange(1, channels + 1), t, data, t + rnd.randrange(5), rnd.randrange(2**32)))
+    return calls
+
+
+def _with_library(calls: list[tuple[Any, ...]], chunk_size: int, compression: CompressionType) -> bytes:
+    out = io.BytesIO()
+    w = Writer(out, chunk_size=chunk_size, compression=compression)
+    w.start(profile="p", library="test")
+    for c in calls:
+        if c[0] == "message":
+            w.add_message(channel_id=c[1], log_time=c[2], data=c[3], publish_time=c[4], sequence=c[5])
+        elif c[0] == "schema":
+            w.register_schema(name=c[1], encoding=c[2], data=c[3])
+        elif c[0] == "channel":
+            w.register_channel(topic=c[1], message_encoding=c[2], schema_id=c[3], metadata=c[4])
+        elif c[0] == "attachment":
+            w.add_attachment(create_time=c[1], log_time=c[2], name=c[3], media_type=c[4], data=c[5])
+        else:
+            w.add_metadata(c[1], c[2])
+    w.finish()
+    return out.getvalue()
+
+
+def _with_ours(calls: list[tuple[Any, ...]], chunk_size: int, compression: str, max_pending: int) -> bytes:
+    out = io.BytesIO()
+    w = ChunkedWriter(out, chunk_size=chunk_size, compression=compression, max_pending=max_pending)
+    w.start(profile="p", library="test")
+    for c in calls:
+        if c[0] == "message":
+            w.add_message(c[1], c[2], c[3], c[4], c[5])
+        elif c[0] == "schema":
+            w.register_schema(c[1], c[2], c[3])
+        elif c[0] == "channel":
+            w.register_channel(c[1], c[2], c[3], c[4])
+        elif c[0] == "attachment":
+            w.add_attachment(c[1], c[2], c[3], c[4], c[5])
+        else:
+            w.add_metadata(c[1], c[2])
+    w.finish()
+    return out.getvalue()
+
+
+@pytest.mark.parametrize(
+    ("compression", "library_compression"),
+    [("zstd", CompressionType.ZSTD), ("lz4", CompressionType.LZ4), ("", CompressionType.NONE)],
+)
+@pytest.mark.parametrize("chunk_size", [1, 6000, 1 << 20])
+def test_chunked_writer_writes_what_the_library_writes(compression: str, library_compression: CompressionType, chunk_size: int) -> None:
+    for seed in range(3):
+        calls = _calls(seed)
+        want = _with_library(calls, chunk_size, library_compression)
+        got = _with_ours(calls, chunk_size, compression, max_pending=1 + seed)
+        assert got == want, f"seed {seed}: {len(got)} bytes against {len(want)}"
+
+
+def test_chunked_writer_output_reads_back_with_crcs() -> None:
+    calls = _calls(7)
+    data = _with_ours(calls, 5000, "zstd", max_pending=2)
+    reader = make_reader(io.BytesIO(data), validate_crcs=True)
+    got = [(ch.id, m.log_time, m.publish_time, m.sequence, m.data) for _, ch, m in reader.iter_messages(log_time_order=False)]
+    want = [(c[1], c[2], c[4], c[5], c[3]) for c in calls if c[0] == "message"]
+    assert got == want
+    summary = reader.get_summary()
+    assert summary is not None and summary.statistics is not None
+    assert summary.statistics.message_count == len(want) and summary.statistics.chunk_count > 10
+
+
+def test_a_failure_in_the_worker_reaches_the_caller(monkeypatch: pytest.MonkeyPatch) -> None:
+    def broken(data: bytearray, compression: str) -> tuple[bytes, int]:
+        raise MemoryError("compressor out of memory")
+
+    monkeypatch.setattr("d3moe_logs.mcap_writer._compress", broken)
+    w = ChunkedWriter(io.BytesIO(), chunk_size=10, compression="zstd", max_pending=1)
+    w.start()
+    cid = w.register_channel("/t", "json", w.register_schema("s", "jsonschema", b""))
+    w.add_message(cid, 1, b"{}" * 20, 1)  # fills a chunk: handed to the worker
+    with pytest.raises(MemoryError, match="out of memory"):
+        w.add_message(cid, 2, b"{}" * 20, 2)  # the next full chunk waits for the first
+    w.close()
+    with pytest.raises(ValueError, match="compression"):
+        ChunkedWriter(io.BytesIO(), compression="gzip")

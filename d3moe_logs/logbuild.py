@@ -7,6 +7,7 @@ A converter maps its native records into :class:`ContractFrame` objects (pure), 
 
 from __future__ import annotations
 
+import functools
 import struct
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -55,6 +56,47 @@ def transform_from_matrix(parent: str, child: str, parent_from_child: np.ndarray
     return fx.Transform(parent, child, (float(t[0]), float(t[1]), float(t[2])), (q[0], q[1], q[2], q[3]))
 
 
+@functools.lru_cache(maxsize=256)
+def _transform_from_bytes(parent: str, child: str, matrix: bytes) -> fx.Transform:
+    return transform_from_matrix(parent, child, np.frombuffer(matrix, dtype=np.float64).reshape(4, 4))
+
+
+def cached_transform(parent: str, child: str, parent_from_child: np.ndarray) -> fx.Transform:
+    """:func:`transform_from_matrix` remembered by value: camera mounts repeat at every keyframe."""
+    m = np.ascontiguousarray(parent_from_child, dtype=np.float64)
+    return _transform_from_bytes(parent, child, m.tobytes())
+
+
+@functools.lru_cache(maxsize=256)
+def _calibration_fields(name: str, intrinsic: bytes, distortion: bytes, width: int, height: int) -> bytes:
+    msg = fx.camera_calibration(
+        0,
+        name,
+        intrinsic=np.frombuffer(intrinsic, dtype=np.float64).reshape(3, 3),
+        distortion=np.frombuffer(distortion, dtype=np.float64),
+        width=width,
+        height=height,
+    )
+    msg.ClearField("timestamp")
+    return msg.SerializeToString()
+
+
+def calibration_bytes(log_time_ns: int, cam: CameraFrame) -> bytes:
+    """The serialized ``foxglove.CameraCalibration`` of ``cam`` at ``log_time_ns``.
+
+    Calibrations repeat at every keyframe, so all fields but the timestamp are serialized once per camera
+    and value. The timestamp is field 1, the first one written, so the two parts joined are exactly
+    the message's own serialization (``test_calibration_bytes_equal_the_message``)."""
+    fields = _calibration_fields(
+        cam.name,
+        np.ascontiguousarray(cam.intrinsic, dtype=np.float64).tobytes(),
+        np.ascontiguousarray(cam.distortion, dtype=np.float64).tobytes(),
+        int(cam.width),
+        int(cam.height),
+    )
+    return fx.CameraCalibration(timestamp=fx.timestamp(log_time_ns)).SerializeToString() + fields
+
+
 def image_size(data: bytes) -> tuple[int, int]:
     """(width, height) read from a JPEG's SOF marker or a PNG's IHDR, without decoding; (0, 0) if unknown."""
     if data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) >= 24:
@@ -97,20 +139,15 @@ def write_frame(
     t = frame.log_time_ns
     ego = frame.ego
     tfs = [fx.Transform(world_frame, ego_frame, ego.position_m, ego.rotation_wxyz)]
-    tfs += [transform_from_matrix(ego_frame, cam.name, cam.ego_from_camera) for cam in frame.cameras]
+    tfs += [cached_transform(ego_frame, cam.name, cam.ego_from_camera) for cam in frame.cameras]
     tfs += list(frame.extra_transforms)
     w.write_proto(Topic.TF, fx.frame_transforms(t, tfs), log_time_ns=t)
     w.write_proto(Topic.EGO_POSE, fx.pose_in_frame(t, world_frame, ego.position_m, ego.rotation_wxyz), log_time_ns=t)
     w.write_json(Topic.EGO_STATE, Schema.EGO_STATE, ego, log_time_ns=t)
     images = 0
     for cam in frame.cameras:
-        w.write_proto(
-            Topic.camera_calibration(cam.name),
-            fx.camera_calibration(
-                t, cam.name, intrinsic=cam.intrinsic, distortion=cam.distortion, width=cam.width, height=cam.height
-            ),
-            log_time_ns=t,
-        )
+        cid = w.proto_channel(Topic.camera_calibration(cam.name), fx.CameraCalibration)
+        w.write(cid, calibration_bytes(t, cam), log_time_ns=t)
         if cam.data is not None:
             w.write_proto(
                 Topic.camera_image(cam.name), fx.compressed_image(t, cam.name, cam.data, cam.image_format), log_time_ns=t

@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import orjson
 
 from d3moe_logs.contract import Schema
 from d3moe_logs.errors import SourceError
@@ -238,7 +239,7 @@ def load_map(path: str | Path) -> MapData:
     if p.suffix == ".gpkg":
         raise SourceError(f"{p}: nuPlan .gpkg maps are not supported yet; convert with --maps pointing to GeoJSON")
     try:
-        doc = json.loads(p.read_text())
+        doc = orjson.loads(p.read_bytes())
     except (OSError, ValueError) as exc:
         raise SourceError(f"{p}: cannot read map GeoJSON ({exc})") from exc
     return map_from_geojson(doc, name=p.stem)

@@ -23,20 +23,17 @@ _STATIC_RGB = (180, 180, 180)
 
 
 def agents_update(agents: Agents, *, ego_frame: str = EGO_FRAME) -> fx.SceneUpdate:
-    cubes = [
-        fx.cube(
-            (b[BoxColumn.X], b[BoxColumn.Y], b[BoxColumn.Z]),
-            (b[BoxColumn.LENGTH], b[BoxColumn.WIDTH], b[BoxColumn.HEIGHT]),
-            float(b[BoxColumn.YAW]),
-            _CLASS_RGB.get(name, _STATIC_RGB),
-        )
-        for b, name in zip(agents.boxes, agents.names)
-    ]
+    b = np.asarray(agents.boxes, dtype=np.float64).reshape(-1, len(BoxColumn))
+    boxes = fx.scene_entity(agents.timestamp_ns, ego_frame, "agents")
+    fx.add_cubes(
+        boxes,
+        b[:, [BoxColumn.X, BoxColumn.Y, BoxColumn.Z]],
+        b[:, [BoxColumn.LENGTH, BoxColumn.WIDTH, BoxColumn.HEIGHT]],
+        b[:, BoxColumn.YAW],
+        [_CLASS_RGB.get(name, _STATIC_RGB) for name in agents.names],
+    )
     ego = fx.cube((EGO_REAR_AXLE_TO_CENTER_M, 0.0, 0.9), (EGO_LENGTH_M, EGO_WIDTH_M, 1.8), 0.0, (255, 255, 255), 0.8)
-    ents = [
-        fx.scene_entity(agents.timestamp_ns, ego_frame, "agents", cubes=cubes),
-        fx.scene_entity(agents.timestamp_ns, ego_frame, "ego", cubes=[ego]),
-    ]
+    ents = [boxes, fx.scene_entity(agents.timestamp_ns, ego_frame, "ego", cubes=[ego])]
     return fx.scene_update(agents.timestamp_ns, ents)
 
 
@@ -77,16 +74,27 @@ def planner_update(
     return fx.scene_update(candidates.timestamp_ns, ents)
 
 
+# The map's markers are for the eye: lines are drawn with their points thinned to within this distance of
+# the original (Douglas-Peucker); the d3moe.Map message keeps every point.
+MAP_MARKER_TOLERANCE_M = 0.05
+
+
+def _thinned(lines: list[np.ndarray]) -> list[np.ndarray]:
+    import shapely
+
+    if not lines:
+        return []
+    geoms = shapely.simplify([shapely.LineString(xy) for xy in lines], MAP_MARKER_TOLERANCE_M, preserve_topology=False)
+    return [shapely.get_coordinates(g) for g in geoms]
+
+
 def map_update(m: MapData, log_time_ns: int, *, world_frame: str = WORLD_FRAME) -> fx.SceneUpdate:
-    lines = []
-    for p in m.drivable:
-        ring = np.concatenate([p.exterior, p.exterior[:1]])
-        lines.append(fx.line_strip(ring, (200, 200, 200), 1.5, z=0.0, alpha=0.8))
-    for lane in m.lanes:
-        lines.append(fx.line_strip(lane.centerline, (255, 230, 120), 1.0, z=0.01, alpha=0.6))
-    for p in m.intersections:
-        ring = np.concatenate([p.exterior, p.exterior[:1]])
-        lines.append(fx.line_strip(ring, (140, 140, 255), 1.0, z=0.02, alpha=0.6))
+    drivable = _thinned([np.concatenate([p.exterior, p.exterior[:1]]) for p in m.drivable if len(p.exterior) >= 2])
+    lanes = _thinned([lane.centerline for lane in m.lanes if len(lane.centerline) >= 2])
+    inters = _thinned([np.concatenate([p.exterior, p.exterior[:1]]) for p in m.intersections if len(p.exterior) >= 2])
+    lines = [fx.line_strip(ring, (200, 200, 200), 1.5, z=0.0, alpha=0.8) for ring in drivable]
+    lines += [fx.line_strip(c, (255, 230, 120), 1.0, z=0.01, alpha=0.6) for c in lanes]
+    lines += [fx.line_strip(ring, (140, 140, 255), 1.0, z=0.02, alpha=0.6) for ring in inters]
     ent = fx.scene_entity(log_time_ns, world_frame, "map", lines=lines)
     return fx.scene_update(log_time_ns, [ent], replace_all=False)
 

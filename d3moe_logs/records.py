@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
+import orjson
 
 from d3moe_logs.contract import SCHEMA_VERSION, TRAJ_STEPS, Schema, Style
 from d3moe_logs.errors import ContractError
@@ -380,8 +381,16 @@ def register_decoder(schema_name: str, decoder: Any) -> None:
 
 
 def encode(record: _Record) -> bytes:
-    """Compact UTF-8 JSON of a record; NaN is refused (use None)."""
-    return json.dumps(record.to_dict(), separators=(",", ":"), allow_nan=False).encode()
+    """Compact UTF-8 JSON of a record; NaN and infinities are refused (use None).
+
+    orjson writes it (an order of magnitude faster than the standard library for float-heavy records such as
+    maps and agents). orjson turns NaN into null, so a record whose JSON holds a null is checked once more
+    by the standard library, which refuses NaN."""
+    d = record.to_dict()
+    data = orjson.dumps(d, option=orjson.OPT_SERIALIZE_NUMPY)
+    if b"null" in data:
+        json.dumps(d, allow_nan=False)  # ValueError if a null came from a NaN rather than a None
+    return data
 
 
 def decode(schema_name: str, data: bytes) -> Any:
@@ -391,7 +400,7 @@ def decode(schema_name: str, data: bytes) -> Any:
     except KeyError:
         raise ContractError(f"no decoder for schema {schema_name!r}") from None
     try:
-        return decoder(json.loads(data))
+        return decoder(orjson.loads(data))
     except (KeyError, TypeError, ValueError) as exc:
         raise ContractError(f"malformed {schema_name} message: {exc}") from exc
 

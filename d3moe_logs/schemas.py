@@ -5,6 +5,7 @@ Units and frames are in each field's description; ``docs/log-contract.md`` is th
 
 from __future__ import annotations
 
+import functools
 import json
 from typing import Any
 
@@ -215,6 +216,7 @@ JSON_SCHEMAS: dict[str, dict[str, Any]] = {
 }
 
 
+@functools.cache
 def schema_bytes(name: str) -> bytes:
     s = dict(JSON_SCHEMAS[name])
     s["$schema"] = "https://json-schema.org/draft/2020-12/schema"

@@ -191,6 +191,28 @@ def test_writer_leaves_no_file_on_error(tmp_path) -> None:  # type: ignore[no-un
     assert list(tmp_path.iterdir()) == []
 
 
+class _FailingStream(io.BytesIO):
+    def write(self, data) -> int:  # type: ignore[no-untyped-def, override]
+        if self.tell() + len(data) > 2000:
+            raise OSError(28, "No space left on device")
+        return super().write(data)
+
+
+def test_writer_raises_a_write_error_and_leaves_no_file(tmp_path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    with pytest.raises(OSError, match="No space left"):
+        _write_log(_FailingStream(), 40)
+    # the same at a path, failing in the final flush: neither the target nor the temporary file remains
+    target = tmp_path / "x.mcap"
+
+    def full(fd: int) -> None:
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr("d3moe_logs.writer.os.fsync", full)
+    with pytest.raises(OSError, match="No space left"):
+        _write_log(str(target), 40)
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_reader_refuses_bad_files(tmp_path) -> None:  # type: ignore[no-untyped-def]
     good = tmp_path / "good.mcap"
     _write_log(str(good))
@@ -219,3 +241,35 @@ def test_image_size_reads_jpeg_header() -> None:
 
     assert image_size(tiny_jpeg(0, 64, 36)) == (64, 36)
     assert image_size(b"not an image") == (0, 0)
+
+
+def test_calibration_bytes_equal_the_message() -> None:
+    """The cached calibration fields joined after the timestamp are the message's own serialization."""
+    from d3moe_logs import foxglove as fx
+    from d3moe_logs.logbuild import CameraFrame, calibration_bytes
+
+    k = np.array([[1545.0, 0.0, 960.0], [0.0, 1545.0, 560.0], [0.0, 0.0, 1.0]])
+    d = np.array([-0.35, 0.11, 0.0, 0.0, -0.02])
+    cam = CameraFrame("CAM_F0", k, d, np.eye(4), width=1920, height=1080)
+    for t in (0, 1_700_000_000_123_456_789, 5):
+        want = fx.camera_calibration(t, "CAM_F0", intrinsic=k, distortion=d, width=1920, height=1080)
+        assert calibration_bytes(t, cam) == want.SerializeToString()
+        back = fx.CameraCalibration.FromString(calibration_bytes(t, cam))
+        assert fx.timestamp_ns(back.timestamp) == t and list(back.K) == k.reshape(-1).tolist()
+
+
+def test_encode_refuses_nan_hidden_among_nones() -> None:
+    """orjson would write NaN as null; the encoder must still refuse it, and keep a real None."""
+    from d3moe_logs.records import encode
+
+    def pool(mean_speed: float) -> StylePool:
+        return StylePool(1, "t", tuple(
+            StyleTrajectory(s, np.zeros((8, 3)), {"mean_speed_mps": mean_speed}, "logged", scores={"dac": None}) for s in Style
+        ))
+
+    assert b'"dac":null' in encode(pool(1.0))
+    with pytest.raises(ValueError):
+        encode(pool(float("nan")))
+    bad_pose = EgoState("k", 0, (float("inf"), 0.0, 0.0), (1.0, 0, 0, 0), 0.0, (8.0, 0.0), (0.0, 0.0), (0, 1, 0, 0))
+    with pytest.raises(ValueError):
+        encode(bad_pose)

@@ -134,6 +134,20 @@ def test_truncated_pickle_fails_that_log_only(make_navsim_root, tmp_path: Path) 
     assert sorted(p.name for p in out.iterdir()) == ["good.mcap"]
 
 
+@pytest.mark.parametrize("style_pool", [False, True])
+def test_a_bad_frame_mid_log_fails_that_log_and_leaves_no_file(make_navsim_root, tmp_path: Path, style_pool: bool) -> None:  # type: ignore[no-untyped-def]
+    root = make_navsim_root({"good": 6, "bad": 6})
+    path = root / "navsim_logs" / "mini" / "bad.pkl"
+    frames = pickle.loads(path.read_bytes())  # our own test file
+    del frames[4]["ego_dynamic_state"]
+    path.write_bytes(pickle.dumps(frames))
+    out = tmp_path / "out"
+    reports = {r.log_name: r for r in convert_navsim(root, "mini", out, style_pool=style_pool)}
+    assert reports["good"].ok and not reports["bad"].ok
+    assert "bad.pkl frame 4: missing key 'ego_dynamic_state'" in (reports["bad"].error or "")
+    assert sorted(p.name for p in out.iterdir()) == ["good.mcap"]
+
+
 def test_cli_convert_and_info(make_navsim_root, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
     root = make_navsim_root({"log-a": 6, "log-b": 6})
     out = tmp_path / "out"

@@ -9,10 +9,13 @@ from __future__ import annotations
 import json
 import logging
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+from typing import Any
+
+import numpy as np
 
 from d3moe_converters.navsim.mapping import frame_to_contract
 from d3moe_converters.navsim.source import NavsimSource
@@ -54,13 +57,23 @@ class ConvertReport:
         return {k: json.dumps(v) if not isinstance(v, str) else v for k, v in asdict(self).items() if v is not None}
 
 
-def _load_map(log_name: str, maps_dir: Path | None, frames: Sequence[ContractFrame]) -> MapData | None:
+def _load_map(log_name: str, maps_dir: Path | None, extent: tuple[float, float, float, float]) -> MapData | None:
     if maps_dir is None:
         return None
     path = maps_dir / f"{log_name}.geojson"
     if not path.is_file():
         return None
-    return load_map(path).crop(log_extent(frames))
+    return load_map(path).crop(extent)
+
+
+def _raw_extent(raw_frames: Sequence[Mapping[str, Any]], pkl_path: Path) -> tuple[float, float, float, float]:
+    """(xmin, ymin, xmax, ymax) of the ego positions, read straight from the frame dicts."""
+    try:
+        xy = np.array([np.asarray(f["ego2global_translation"], dtype=np.float64).reshape(3)[:2] for f in raw_frames])
+    except (KeyError, TypeError, ValueError):
+        # a malformed frame: map them all, so that the one at fault is named as frame_to_contract names it
+        return log_extent([frame_to_contract(f, where=f"{pkl_path} frame {i}") for i, f in enumerate(raw_frames)])
+    return (float(xy[:, 0].min()), float(xy[:, 1].min()), float(xy[:, 0].max()), float(xy[:, 1].max()))
 
 
 def convert_log(
@@ -79,12 +92,19 @@ def convert_log(
     try:
         raw_frames = source.load_frames(log_name)
         pkl_path = source.log_path(log_name)
-        frames = [frame_to_contract(f, cameras=cameras, where=f"{pkl_path} frame {i}") for i, f in enumerate(raw_frames)]
-        if not frames:
+        if not raw_frames:
             raise D3moeError(f"{pkl_path}: the log has no frames")
-        m = _load_map(log_name, maps_dir, frames)
-        pools: list[StylePool | None] = [None] * len(frames)
+
+        def mapped(i: int) -> ContractFrame:
+            return frame_to_contract(raw_frames[i], cameras=cameras, where=f"{pkl_path} frame {i}")
+
+        # The style pool needs every frame at once (it looks 4 s ahead); without it frames are mapped as they
+        # are written, which overlaps the mapping with the background writer's compression.
+        frames: list[ContractFrame] | None = None
+        pools: list[StylePool | None] = [None] * len(raw_frames)
         if style_pool:
+            frames = [mapped(i) for i in range(len(raw_frames))]
+            m = _load_map(log_name, maps_dir, log_extent(frames))
             from d3moe_logs.styles import style_pools_for_sequence
 
             pools = style_pools_for_sequence(
@@ -92,7 +112,11 @@ def convert_log(
                 [f.agents if f.agents is not None else Agents.empty(f.log_time_ns) for f in frames],
                 map=m,
             )
-        cams = tuple(c.name for c in frames[0].cameras)
+            head = frames[0]
+        else:
+            head = mapped(0)
+            m = _load_map(log_name, maps_dir, _raw_extent(raw_frames, pkl_path)) if maps_dir is not None else None
+        cams = tuple(c.name for c in head.cameras)
         first = raw_frames[0]
         meta = LogMetadata(
             source=Source.NAVSIM,
@@ -101,7 +125,7 @@ def convert_log(
             cameras=cams,
             extra={
                 "split": source.split,
-                "has_agents": json.dumps(frames[0].agents is not None),
+                "has_agents": json.dumps(head.agents is not None),
                 "has_map": json.dumps(m is not None),
                 "source_pickle": f"navsim_logs/{source.split}/{log_name}.pkl",
             },
@@ -114,13 +138,14 @@ def convert_log(
                 meta.extra["source_pickle"],
                 pkl_path.read_bytes(),
                 media_type="application/x-python-pickle",
-                log_time_ns=frames[0].log_time_ns,
+                log_time_ns=head.log_time_ns,
             )
             if m is not None:
-                write_map(w, m, frames[0].log_time_ns)
+                write_map(w, m, head.log_time_ns)
                 report.has_map = True
             prev_t: int | None = None
-            for frame, pool in zip(frames, pools):
+            for i, pool in enumerate(pools):
+                frame = frames[i] if frames is not None else (head if i == 0 else mapped(i))
                 loaded = []
                 for cam in frame.cameras:
                     data = source.read_blob(cam.source_path)
@@ -143,7 +168,7 @@ def convert_log(
                 prev_t = frame.log_time_ns
                 if progress is not None:
                     progress(1)
-            report.has_agents = frames[0].agents is not None
+            report.has_agents = head.agents is not None
             report.seconds = time.perf_counter() - t0
             w.add_metadata(CONVERT_REPORT_METADATA_NAME, report.to_record())
         report.output = str(output)

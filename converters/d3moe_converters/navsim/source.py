@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+import os
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,6 +27,10 @@ class NavsimSource:
     @property
     def blobs_dir(self) -> Path:
         return Path(self.data_root) / "sensor_blobs" / self.split
+
+    @functools.cached_property
+    def _blobs(self) -> str:
+        return str(self.blobs_dir)
 
     @property
     def maps_dir(self) -> Path:
@@ -59,6 +65,7 @@ class NavsimSource:
         if not data_path:
             return None
         try:
-            return (self.blobs_dir / data_path).read_bytes()
+            with open(os.path.join(self._blobs, data_path), "rb") as f:  # (pathlib costs more than the read)
+                return f.read()
         except OSError:
             return None

@@ -66,6 +66,9 @@ def main() -> None:
         "rosbags-convert (ROS1 -> ROS2 mcap)": ["rosbags-convert", "--src", str(bag), "--dst-storage", "mcap", "--dst"],
         "d3moe-logs convert rosbag": [*ours, "-o"],
         "d3moe-logs convert rosbag --compression lz4": [*ours, "--compression", "lz4", "-o"],
+        # rosbags-convert writes its mcap chunks uncompressed: this row compares like with like
+        "d3moe-logs convert rosbag --compression none": [*ours, "--compression", "none", "-o"],
+        "d3moe-logs convert rosbag --compression none --no-style-pool": [*ours, "--compression", "none", "--no-style-pool", "-o"],
         "d3moe-logs convert rosbag --no-style-pool": [*ours, "--no-style-pool", "-o"],
     }
     best: dict[str, float] = {k: float("inf") for k in runs}
@@ -84,7 +87,7 @@ def main() -> None:
     print(f"bag: {bag.name}  {mb:.1f} MB, {args.frames} frames, cameras {args.cameras} at {args.image_size}")
     print(f"best of {args.repeat} (whole process, start-up included):")
     for name, dt in best.items():
-        print(f"  {name:<46} {dt:7.2f} s  {mb / dt:7.1f} MB/s  x{base / dt:.2f} vs rosbags-convert")
+        print(f"  {name:<62} {dt:7.2f} s  {mb / dt:7.1f} MB/s  x{base / dt:.2f} vs rosbags-convert")
 
 
 if __name__ == "__main__":

@@ -2,7 +2,8 @@
 
 A path target is written to a temporary file beside it and renamed into place only when the ``with``
 block ends without an exception (a crash or Ctrl-C leaves nothing under the target name). A stream target
-(e.g. ``io.BytesIO`` in tests) is written directly. The MCAP records are written by
+(e.g. ``io.BytesIO`` in tests) is written directly. The file is not fsynced (neither the mcap CLI nor rosbag
+does): the rename protects against the process failing, not against a power cut right after it. The MCAP records are written by
 :class:`d3moe_logs.mcap_writer.ChunkedWriter`: the mcap library's file, byte for byte, with chunk compression
 in a worker thread beside the caller.
 """
@@ -133,7 +134,6 @@ class LogWriter(MessageSink):
             self._writer.finish()
             if self._tmp_path is not None:
                 self._stream.flush()
-                os.fsync(self._stream.fileno())
                 # mkstemp makes the file 0600; give it the mode an ordinary open() would (0666 less the umask).
                 os.fchmod(self._stream.fileno(), default_file_mode())
                 self._stream.close()

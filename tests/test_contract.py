@@ -201,13 +201,13 @@ class _FailingStream(io.BytesIO):
 def test_writer_raises_a_write_error_and_leaves_no_file(tmp_path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
     with pytest.raises(OSError, match="No space left"):
         _write_log(_FailingStream(), 40)
-    # the same at a path, failing in the final flush: neither the target nor the temporary file remains
+    # the same at a path, failing as the file is closed: neither the target nor the temporary file remains
     target = tmp_path / "x.mcap"
 
-    def full(fd: int) -> None:
+    def full(fd: int, mode: int) -> None:
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr("d3moe_logs.writer.os.fsync", full)
+    monkeypatch.setattr("d3moe_logs.writer.os.fchmod", full)
     with pytest.raises(OSError, match="No space left"):
         _write_log(str(target), 40)
     assert list(tmp_path.iterdir()) == []

@@ -5,7 +5,8 @@ one log of 200 keyframes with all 8 cameras at 1920x1080, with its GeoJSON map. 
 fresh process, alternately, ``--repeat`` times (best time of each kept):
 
 - ``ours``: ``convert_log(NavsimSource(root, split), log, out, maps_dir=ROOT/maps, style_pool=False)``;
-- ``ours + style pool``: the same with ``style_pool=True`` (the paper's offline style augmentation);
+- ``ours + style pool``: the same with ``style_pool=True`` (the paper's offline style augmentation), the pools
+  computed by one worker process per CPU (at most 8) while the log is written, as ``d3moe-logs convert`` does;
 - ``plain mcap copy``: the same JPEG files read from disk and written with ``mcap.writer.Writer`` -- one
   channel per camera, 4 MiB zstd chunks like ours, nothing else.
 
@@ -101,6 +102,7 @@ def child(mode: str, root: Path, out: Path) -> None:
     """One conversion in this (fresh) process; prints a JSON line with its time, bytes and peak RSS."""
     from d3moe_converters.navsim import convert_log
     from d3moe_converters.navsim.source import NavsimSource
+    from d3moe_logs.style_workers import default_workers
 
     source = NavsimSource(root, SPLIT)
     t0 = time.perf_counter()
@@ -108,7 +110,9 @@ def child(mode: str, root: Path, out: Path) -> None:
         image_bytes = plain_copy(root, out)
         pools = 0
     else:
-        report = convert_log(source, LOG, out, maps_dir=source.maps_dir, style_pool=mode != "ours")
+        report = convert_log(
+            source, LOG, out, maps_dir=source.maps_dir, style_pool=mode != "ours", pool_workers=default_workers()
+        )
         if not report.ok:
             raise SystemExit(f"conversion failed: {report.error}")
         image_bytes, pools = report.image_bytes, report.style_pools
@@ -118,6 +122,8 @@ def child(mode: str, root: Path, out: Path) -> None:
         "image_bytes": image_bytes,
         "style_pools": pools,
         "peak_rss_mb": peak_rss_mb(),
+        # the largest style pool worker process (they have ended by now)
+        "worker_peak_rss_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss * 1024 / 1e6,
     }
     print(json.dumps(record))
 
@@ -179,6 +185,7 @@ def main() -> None:
         ("ours + style pool / plain", f"{ratio_pool:.2f}", "", None),
         ("style pool adds", f"{extra:+.0%} ({per_pool_ms:.0f} ms/pool)", "< 20 %", extra < 0.2),
         ("peak RSS of the converter", f"{peak:.0f} MB", "< 500 MB (1,000 frames)", peak < 500.0),
+        ("peak RSS of a style pool worker", f"{best['ours + style pool']['worker_peak_rss_mb']:.0f} MB", "", None),
     ]
     w0 = max(len(r[0]) for r in rows)
     w1 = max(len(r[1]) for r in rows)

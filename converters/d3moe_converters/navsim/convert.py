@@ -11,6 +11,7 @@ import logging
 import time
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from contextlib import ExitStack
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -24,7 +25,8 @@ from d3moe_logs.errors import D3moeError
 from d3moe_logs.logbuild import ContractFrame, image_size, log_extent, write_frame, write_map
 from d3moe_logs.maps import MapData, load_map
 from d3moe_logs.metadata import LogMetadata
-from d3moe_logs.records import Agents, StylePool
+from d3moe_logs.records import Agents
+from d3moe_logs.style_workers import StylePoolWorkers, default_workers
 from d3moe_logs.writer import LogWriter
 
 log = logging.getLogger(__name__)
@@ -84,11 +86,15 @@ def convert_log(
     cameras: Sequence[str] | None = None,
     maps_dir: Path | None = None,
     style_pool: bool = True,
+    pool_workers: int = 1,
     progress: Callable[[int], None] | None = None,
 ) -> ConvertReport:
-    """Convert one log to ``output``. A failure returns a report with ``error`` set and leaves no file."""
+    """Convert one log to ``output``. A failure returns a report with ``error`` set and leaves no file.
+
+    ``pool_workers`` processes compute the style pool while the log is written (1: in this process, first)."""
     t0 = time.perf_counter()
     report = ConvertReport(log_name=log_name, output=None)
+    stack = ExitStack()
     try:
         raw_frames = source.load_frames(log_name)
         pkl_path = source.log_path(log_name)
@@ -101,16 +107,19 @@ def convert_log(
         # The style pool needs every frame at once (it looks 4 s ahead); without it frames are mapped as they
         # are written, which overlaps the mapping with the background writer's compression.
         frames: list[ContractFrame] | None = None
-        pools: list[StylePool | None] = [None] * len(raw_frames)
+        pools: StylePoolWorkers | None = None
         if style_pool:
             frames = [mapped(i) for i in range(len(raw_frames))]
             m = _load_map(log_name, maps_dir, log_extent(frames))
-            from d3moe_logs.styles import style_pools_for_sequence
-
-            pools = style_pools_for_sequence(
-                [f.ego for f in frames],
-                [f.agents if f.agents is not None else Agents.empty(f.log_time_ns) for f in frames],
-                map=m,
+            # started before the writer (no thread to fork beside); later pools are computed as earlier
+            # keyframes are written
+            pools = stack.enter_context(
+                StylePoolWorkers(
+                    [f.ego for f in frames],
+                    [f.agents if f.agents is not None else Agents.empty(f.log_time_ns) for f in frames],
+                    map=m,
+                    workers=pool_workers,
+                )
             )
             head = frames[0]
         else:
@@ -144,8 +153,9 @@ def convert_log(
                 write_map(w, m, head.log_time_ns)
                 report.has_map = True
             prev_t: int | None = None
-            for i, pool in enumerate(pools):
+            for i in range(len(raw_frames)):
                 frame = frames[i] if frames is not None else (head if i == 0 else mapped(i))
+                pool = pools.get(i) if pools is not None else None
                 loaded = []
                 for cam in frame.cameras:
                     data = source.read_blob(cam.source_path)
@@ -177,6 +187,8 @@ def convert_log(
         report.error = str(exc)
         report.output = None
         log.warning("log %s failed: %s", log_name, exc)
+    finally:
+        stack.close()
     report.seconds = time.perf_counter() - t0
     return report
 
@@ -203,9 +215,11 @@ def convert_navsim(
 ) -> list[ConvertReport]:
     """Convert every (or the named) log of a split into ``out_dir/<log_name>.mcap``.
 
-    ``maps_dir`` defaults to ``ROOT/maps`` when that folder exists. With ``workers > 1`` logs convert in
-    parallel processes and ``on_frames`` is called once per finished log.
+    ``maps_dir`` defaults to ``ROOT/maps`` when that folder exists. ``workers`` processes (0: one per CPU,
+    at most 8): several logs convert in parallel, one per process, and ``on_frames`` is called once per
+    finished log; a single log uses them for its style pool.
     """
+    workers = workers or default_workers()
     source = NavsimSource(Path(data_root), split)
     names = source.log_names()
     if logs:
@@ -222,7 +236,16 @@ def convert_navsim(
     cams = tuple(cameras) if cameras is not None else None
     if workers <= 1 or len(names) == 1:
         for n in names:
-            r = convert_log(source, n, out / f"{n}.mcap", cameras=cams, maps_dir=maps, style_pool=style_pool, progress=on_frames)
+            r = convert_log(
+                source,
+                n,
+                out / f"{n}.mcap",
+                cameras=cams,
+                maps_dir=maps,
+                style_pool=style_pool,
+                pool_workers=workers,
+                progress=on_frames,
+            )
             reports.append(r)
             if on_log:
                 on_log(r)

@@ -17,12 +17,10 @@ from __future__ import annotations
 import bisect
 import json
 import logging
-import multiprocessing as mp
-import os
 import time
 from collections import Counter, deque
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
+from contextlib import ExitStack
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -48,12 +46,13 @@ from d3moe_converters.rosbag.rostypes import (
 )
 from d3moe_converters.rosbag.source import RosbagSource
 from d3moe_logs import foxglove as fx
-from d3moe_logs.contract import CONVERT_REPORT_METADATA_NAME, KEYFRAME_HZ, TRAJ_STEPS, Source, Topic
+from d3moe_logs.contract import CONVERT_REPORT_METADATA_NAME, KEYFRAME_HZ, Source, Topic
 from d3moe_logs.errors import ConfigError, SourceError
 from d3moe_logs.geometry import se3_inverse
 from d3moe_logs.logbuild import ContractFrame, image_size, transform_from_matrix, write_frame
 from d3moe_logs.metadata import LogMetadata
 from d3moe_logs.records import Agents, EgoState, StylePool
+from d3moe_logs.style_workers import StylePoolWorkers, default_workers
 from d3moe_logs.writer import LogWriter
 
 log = logging.getLogger(__name__)
@@ -188,7 +187,6 @@ class KeyframePlan:
     images: dict[str, ImageRef]  # camera name -> source image
     calibrations: dict[str, m.Intrinsics | None]
     ego_from_camera: dict[str, np.ndarray]
-    pool: StylePool | None = None
     data: dict[str, tuple[bytes, str, int, int]] = field(default_factory=dict)  # cam -> bytes, fmt, w, h
     waiting: int = 0
 
@@ -202,6 +200,7 @@ class Plan:
     keyframes: list[KeyframePlan]
     window: tuple[int | None, int | None]
     metadata: LogMetadata
+    style_pool: bool = False  # compute the style pool (2 Hz keyframes and asked for)
 
 
 def _window(opts: RosbagOptions, start_ns: int) -> tuple[int | None, int | None]:
@@ -476,15 +475,11 @@ def plan_conversion(src: RosbagSource, opts: RosbagOptions, report: RosbagReport
         for f in sorted(unconnected_agents):
             report.notes.append(f"detections in frame {f!r} not connected to {ego_frame}; those keyframes have no agents")
 
-    # -- style pool
-    if keyframes and opts.style_pool:
-        if abs(float(opts.keyframe_hz) - KEYFRAME_HZ) > 1e-9:
-            report.notes.append(f"style pool skipped: it needs {KEYFRAME_HZ:g} Hz keyframes")
-        else:
-            pools = _style_pools(keyframes, report, workers=opts.workers, progress=progress)
-            for kf, pool in zip(keyframes, pools):
-                kf.pool = pool
-            report.style_pools = sum(p is not None for p in pools)
+    # -- style pool: computed by worker processes while pass 2 writes (write_log)
+    with_pools = bool(keyframes) and opts.style_pool
+    if with_pools and abs(float(opts.keyframe_hz) - KEYFRAME_HZ) > 1e-9:
+        report.notes.append(f"style pool skipped: it needs {KEYFRAME_HZ:g} Hz keyframes")
+        with_pools = False
 
     report.replayable = bool(cameras) and len(keyframes) >= 4
     if cameras and not report.replayable:
@@ -510,7 +505,7 @@ def plan_conversion(src: RosbagSource, opts: RosbagOptions, report: RosbagReport
             "driving_command": "derived: logged path 20 m ahead, lateral > 2 m left, < -2 m right (NAVSIM rule)",
         },
     )
-    return Plan(src.log_name, cameras, world_frame, ego_frame, keyframes, window, meta)
+    return Plan(src.log_name, cameras, world_frame, ego_frame, keyframes, window, meta, with_pools)
 
 
 def _restamp(s: m.OdomSample, t: int) -> m.OdomSample:
@@ -547,51 +542,6 @@ def _ego_from_frame(
     return None
 
 
-STYLE_POOL_CHUNK = 16  # keyframes per task (the progress bar moves once per task)
-
-
-def _pools_chunk(egos: list[EgoState], agents: list[Agents], keep: int) -> list[StylePool | None]:
-    from d3moe_logs.styles import style_pools_for_sequence
-
-    return list(style_pools_for_sequence(egos, agents, map=None))[:keep]
-
-
-def _style_pools(
-    keyframes: Sequence[KeyframePlan], report: RosbagReport, *, workers: int = 0, progress: Progress | None = None
-) -> list[StylePool | None]:
-    """The style pool of every keyframe, computed in chunks (by worker processes when ``workers`` allows).
-
-    A keyframe's pool depends on it and the next 8 keyframes only (``style_pools_for_sequence``: the
-    logged 4 s future and the oracle's next 8 agent frames), so chunk ``[a, b)`` is computed from the slice
-    ``[a, b + 8)`` and the results equal one call over the whole sequence.
-    """
-    try:
-        import d3moe_logs.styles  # noqa: F401
-    except ModuleNotFoundError as exc:
-        if not (exc.name or "").startswith("d3moe_logs.styles"):
-            raise
-        report.notes.append("style pool skipped: d3moe_logs.styles is not available in this build")
-        return [None] * len(keyframes)
-    egos = [kf.ego for kf in keyframes]
-    agents = [kf.agents if kf.agents is not None else Agents.empty(kf.t_ns) for kf in keyframes]
-    n = len(egos)
-    bounds = [(a, min(n, a + STYLE_POOL_CHUNK)) for a in range(0, n, STYLE_POOL_CHUNK)]
-    tasks = [(egos[a : b + TRAJ_STEPS], agents[a : b + TRAJ_STEPS], b - a) for a, b in bounds]
-    procs = min(workers or min(8, os.cpu_count() or 1), len(tasks))
-    out: list[StylePool | None] = []
-    if procs <= 1:
-        for task in tasks:
-            out.extend(_pools_chunk(*task))
-            if progress is not None:
-                progress("style pool", task[2], n)
-        return out
-    ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else None
-    with ProcessPoolExecutor(max_workers=procs, mp_context=ctx) as pool:
-        for task, res in zip(tasks, pool.map(_pools_chunk, *zip(*tasks))):
-            out.extend(res)
-            if progress is not None:
-                progress("style pool", task[2], n)
-    return out
 
 
 # -- pass 2 ----------------------------------------------------------------------------------------
@@ -614,11 +564,11 @@ def _calibration(t: int, name: str, cal: m.Intrinsics | None, width: int, height
     )
 
 
-def _write_keyframe(w: LogWriter, plan: Plan, kf: KeyframePlan) -> int:
+def _write_keyframe(w: LogWriter, plan: Plan, kf: KeyframePlan, pool: StylePool | None) -> int:
     t = kf.t_ns
     mounts = tuple(transform_from_matrix(plan.ego_frame, name, mat) for name, mat in kf.ego_from_camera.items())
     frame = ContractFrame(t, kf.ego, kf.agents, cameras=(), extra_transforms=mounts)
-    write_frame(w, frame, style_pool=kf.pool, world_frame=plan.world_frame, ego_frame=plan.ego_frame)
+    write_frame(w, frame, style_pool=pool, world_frame=plan.world_frame, ego_frame=plan.ego_frame)
     images = 0
     for c in plan.cameras:
         got = kf.data.get(c.name)
@@ -665,7 +615,18 @@ def write_log(
         w = RemoteLogWriter(output, metadata=plan.metadata, compression=opts.compression)
     else:
         w = LogWriter(output, metadata=plan.metadata, compression=opts.compression)
-    with w:
+    with w, ExitStack() as stack:
+        # Started once the writer is open (a remote writer is forked first, and no thread of a local one runs
+        # yet); the pools of later keyframes are computed while the earlier ones are written.
+        pools: StylePoolWorkers | None = None
+        if plan.style_pool:
+            pools = stack.enter_context(
+                StylePoolWorkers(
+                    [kf.ego for kf in plan.keyframes],
+                    [kf.agents if kf.agents is not None else Agents.empty(kf.t_ns) for kf in plan.keyframes],
+                    workers=opts.workers or default_workers(),
+                )
+            )
         for name, data, media in src.side_files():
             w.add_attachment(name, data, media_type=media, log_time_ns=src.start_ns)
         metas, atts = src.mcap_records()
@@ -700,7 +661,9 @@ def write_log(
             while nxt < len(kfs) and (now is None or (kfs[nxt].waiting <= 0 and kfs[nxt].t_ns <= now)):
                 kf = kfs[nxt]
                 flush(kf.t_ns)
-                report.images += _write_keyframe(w, plan, kf)
+                pool = pools.get(nxt) if pools is not None else None
+                report.style_pools += pool is not None
+                report.images += _write_keyframe(w, plan, kf, pool)
                 report.keyframes += 1
                 kf.data.clear()
                 nxt += 1

@@ -1,0 +1,104 @@
+"""The style pools of one log computed by worker processes while the converter writes.
+
+A keyframe's pool depends on that keyframe and the next ``TRAJ_STEPS`` only (the logged 4 s future and the
+oracle's next agent frames), so chunk ``[a, b)`` is computed from the slice ``[a, b + TRAJ_STEPS)`` and the
+pools equal those of one :func:`~d3moe_logs.styles.style_pools_for_sequence` call over the whole log
+(``test_pools_from_workers_equal_one_call``). :class:`StylePoolWorkers` starts every chunk at once and
+:meth:`~StylePoolWorkers.get` hands pools out in keyframe order, waiting only for the chunk that holds the
+one asked for, so the pools of later keyframes are computed while the converter writes the earlier ones.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+from collections.abc import Sequence
+from concurrent.futures import Future, ProcessPoolExecutor
+from types import TracebackType
+
+from d3moe_logs.contract import TRAJ_STEPS
+from d3moe_logs.maps import MapData
+from d3moe_logs.records import Agents, EgoState, StylePool
+
+CHUNK_KEYFRAMES = 16  # keyframes per task: small enough that the first pools come soon
+MAX_WORKERS = 8
+
+_worker_map: MapData | None = None  # the log's map, given to each worker process once
+
+
+def default_workers() -> int:
+    """One per CPU, at most ``MAX_WORKERS``."""
+    return max(1, min(MAX_WORKERS, os.cpu_count() or 1))
+
+
+def _init_worker(map_data: MapData | None) -> None:
+    global _worker_map
+    _worker_map = map_data
+
+
+def _pools(egos: list[EgoState], agents: list[Agents], keep: int, map_data: MapData | None) -> list[StylePool | None]:
+    from d3moe_logs.styles import style_pools_for_sequence
+
+    return list(style_pools_for_sequence(egos, agents, map=map_data))[:keep]
+
+
+def _worker_chunk(egos: list[EgoState], agents: list[Agents], keep: int) -> list[StylePool | None]:
+    """A task in a worker process: its map came with the process (``_init_worker``)."""
+    return _pools(egos, agents, keep, _worker_map)
+
+
+class StylePoolWorkers:
+    """Style pools of a keyframe sequence, by ``workers`` processes (in this process when ``workers <= 1``).
+
+    Use as a context manager; :meth:`get` is called with increasing indices. Worker processes are forked
+    where the platform can (the map reaches them once, not with every task)."""
+
+    def __init__(
+        self,
+        egos: Sequence[EgoState],
+        agents: Sequence[Agents],
+        *,
+        map: MapData | None = None,  # (shadows the builtin: the converters' keyword)
+        workers: int = 1,
+        chunk: int = CHUNK_KEYFRAMES,
+    ) -> None:
+        n = len(egos)
+        self._bounds = [(a, min(n, a + chunk)) for a in range(0, n, chunk)]
+        self._tasks = [(list(egos[a : b + TRAJ_STEPS]), list(agents[a : b + TRAJ_STEPS]), b - a) for a, b in self._bounds]
+        self._map = map
+        self._chunk = chunk
+        self._pool: ProcessPoolExecutor | None = None
+        self._futures: list[Future[list[StylePool | None]]] = []
+        self._done: dict[int, list[StylePool | None]] = {}
+        procs = min(workers, len(self._tasks))
+        if procs > 1:
+            ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else None
+            self._pool = ProcessPoolExecutor(max_workers=procs, mp_context=ctx, initializer=_init_worker, initargs=(map,))
+            self._futures = [self._pool.submit(_worker_chunk, *task) for task in self._tasks]
+
+    def __enter__(self) -> StylePoolWorkers:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+
+    def get(self, i: int) -> StylePool | None:
+        """The pool of keyframe ``i`` (None where it has no full future)."""
+        k = i // self._chunk
+        if k not in self._done:
+            self._done = {}  # keyframes are asked for in order: earlier chunks are not needed again
+            if self._futures:
+                self._done[k] = self._futures[k].result()
+            else:
+                self._done[k] = _pools(*self._tasks[k], self._map)
+        return self._done[k][i - self._bounds[k][0]]
+
+    def all(self) -> list[StylePool | None]:
+        return [self.get(i) for i in range(sum(b - a for a, b in self._bounds))]

@@ -1,8 +1,9 @@
 """A ``LogWriter`` in a forked child process, fed over a pipe in batches.
 
-mcap's writer is pure Python: framing every record, chunking, compressing and checksumming costs about as
-much CPU as reading the bag and building the keyframes. Handing it to a child lets the two halves run on two
-cores. The child owns a real :class:`d3moe_logs.writer.LogWriter`, so the file is written exactly as in
+Reading a bag through rosbags and building the keyframes keeps one core busy; writing (framing, chunk
+compression, checksums) in a child keeps that work off it. On the benchmark bag this is ~7 % faster than
+writing in process with :class:`~d3moe_logs.mcap_writer.ChunkedWriter` alone (2.72 against 2.94 s). The
+child owns a real :class:`d3moe_logs.writer.LogWriter`, so the file is written exactly as in
 process (temporary file beside the target, renamed into place on success, removed on failure).
 
 :class:`RemoteLogWriter` has the methods the converter and ``logbuild.write_frame`` call. Schema and channel

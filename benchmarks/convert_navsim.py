@@ -70,6 +70,12 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 1e6
 
 
+def cpu_seconds() -> float:
+    """CPU time of this process and its ended children (the style pool workers), user + system."""
+    own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
 def plain_copy(root: Path, out: Path) -> int:
     """Every camera JPEG of the log, as raw bytes, one mcap channel per camera; returns the image bytes."""
     from mcap.writer import CompressionType, Writer
@@ -105,6 +111,7 @@ def child(mode: str, root: Path, out: Path) -> None:
     from d3moe_logs.style_workers import default_workers
 
     source = NavsimSource(root, SPLIT)
+    cpu0 = cpu_seconds()
     t0 = time.perf_counter()
     if mode == "plain mcap copy":
         image_bytes = plain_copy(root, out)
@@ -124,6 +131,7 @@ def child(mode: str, root: Path, out: Path) -> None:
         "peak_rss_mb": peak_rss_mb(),
         # the largest style pool worker process (they have ended by now)
         "worker_peak_rss_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss * 1024 / 1e6,
+        "cpu_seconds": cpu_seconds() - cpu0,
     }
     print(json.dumps(record))
 
@@ -173,6 +181,9 @@ def main() -> None:
     extra = best["ours + style pool"]["seconds"] / best["ours"]["seconds"] - 1.0
     pools = int(best["ours + style pool"]["style_pools"])
     per_pool_ms = (best["ours + style pool"]["seconds"] - best["ours"]["seconds"]) / max(pools, 1) * 1e3
+    pool_cpu_ms = (best["ours + style pool"]["cpu_seconds"] - best["ours"]["cpu_seconds"]) / max(pools, 1) * 1e3
+    ours_cpu_ms = best["ours"]["cpu_seconds"] / args.frames * 1e3
+    ours_ms = best["ours"]["seconds"] / args.frames * 1e3
     print(
         f"\n{args.frames} frames x 8 cameras at {width}x{height}: {mb:.0f} MB of JPEGs, {pools} style pools; "
         f"best of {args.repeat}, each run a fresh process"
@@ -184,6 +195,8 @@ def main() -> None:
         ("ours / plain", f"{ratio:.2f}", ">= 0.80", ratio >= 0.8),
         ("ours + style pool / plain", f"{ratio_pool:.2f}", "", None),
         ("style pool adds", f"{extra:+.0%} ({per_pool_ms:.0f} ms/pool)", "< 20 %", extra < 0.2),
+        ("style pool CPU per keyframe", f"{pool_cpu_ms:.1f} ms", "", None),
+        ("conversion per keyframe (wall / CPU)", f"{ours_ms:.1f} / {ours_cpu_ms:.1f} ms", "", None),
         ("peak RSS of the converter", f"{peak:.0f} MB", "< 500 MB (1,000 frames)", peak < 500.0),
         ("peak RSS of a style pool worker", f"{best['ours + style pool']['worker_peak_rss_mb']:.0f} MB", "", None),
     ]

@@ -72,6 +72,12 @@ class StylePoolWorkers:
         self._done: dict[int, list[StylePool | None]] = {}
         procs = min(workers, len(self._tasks))
         if procs > 1:
+            import d3moe_logs.styles  # noqa: F401 -- imported once here, inherited by forked workers
+            from d3moe_logs.scoring.map_areas import map_geometry
+
+            if map is not None and not map.is_empty:
+                map_geometry(map)  # the map's indexes, built once here rather than in every worker
+
             ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else None
             self._pool = ProcessPoolExecutor(max_workers=procs, mp_context=ctx, initializer=_init_worker, initargs=(map,))
             self._futures = [self._pool.submit(_worker_chunk, *task) for task in self._tasks]

@@ -49,7 +49,7 @@ from d3moe_logs import foxglove as fx
 from d3moe_logs.contract import CONVERT_REPORT_METADATA_NAME, KEYFRAME_HZ, Source, Topic
 from d3moe_logs.errors import ConfigError, SourceError
 from d3moe_logs.geometry import se3_inverse
-from d3moe_logs.logbuild import ContractFrame, image_size, transform_from_matrix, write_frame
+from d3moe_logs.logbuild import ContractFrame, cached_transform, image_size, write_frame
 from d3moe_logs.metadata import LogMetadata
 from d3moe_logs.records import Agents, EgoState, StylePool
 from d3moe_logs.style_workers import StylePoolWorkers, default_workers
@@ -566,7 +566,7 @@ def _calibration(t: int, name: str, cal: m.Intrinsics | None, width: int, height
 
 def _write_keyframe(w: LogWriter, plan: Plan, kf: KeyframePlan, pool: StylePool | None) -> int:
     t = kf.t_ns
-    mounts = tuple(transform_from_matrix(plan.ego_frame, name, mat) for name, mat in kf.ego_from_camera.items())
+    mounts = tuple(cached_transform(plan.ego_frame, name, mat) for name, mat in kf.ego_from_camera.items())
     frame = ContractFrame(t, kf.ego, kf.agents, cameras=(), extra_transforms=mounts)
     write_frame(w, frame, style_pool=pool, world_frame=plan.world_frame, ego_frame=plan.ego_frame)
     images = 0

@@ -45,7 +45,7 @@ import numpy as np
 
 from d3moe_logs.contract import TRAJ_DT_S, TRAJ_STEPS, Style
 from d3moe_logs.geometry import global_to_local_se2, local_to_global_se2, wrap_angle
-from d3moe_logs.kinematics import Feature, features_dict, trajectory_features
+from d3moe_logs.kinematics import FEATURE_NAMES, Feature, trajectory_features
 from d3moe_logs.maps import MapData
 from d3moe_logs.records import Agents, EgoState, StylePool, StyleTrajectory
 from d3moe_logs.scoring import (
@@ -54,13 +54,13 @@ from d3moe_logs.scoring import (
     ScoreResult,
     ScorerMode,
     causal_forecast,
-    oracle_forecast,
     simulate,
 )
 from d3moe_logs.scoring.constants import EGO_FRONT_LENGTH_M, EGO_HALF_WIDTH_M, SIM_DT_S
-from d3moe_logs.scoring.paths import Polyline, lane_reference_path_in_ego_frame
+from d3moe_logs.scoring.forecast import OracleFrames
+from d3moe_logs.scoring.paths import Polyline, lane_reference_path_in_ego_frame, segment_lengths
 from d3moe_logs.scoring.pdm import ScoringScene, raw_progress_of_states, score_scenes
-from d3moe_logs.scoring.simulate import smoothstep
+from d3moe_logs.scoring.simulate import SimulatedStates, simulate_scenes, smoothstep
 
 log = logging.getLogger(__name__)
 
@@ -141,20 +141,33 @@ def _dedupe(s: np.ndarray, xy: np.ndarray, heading: np.ndarray) -> tuple[np.ndar
     return s[keep], xy[keep], heading[keep]
 
 
+def _unwrap(angles: np.ndarray) -> np.ndarray:
+    """``np.unwrap`` of a 1-D float64 array, bit for bit; quick when no step reaches pi (no correction)."""
+    step = angles[1:] - angles[:-1]
+    if not (np.abs(step) < np.pi).all():
+        return np.unwrap(angles)
+    out = angles.copy()
+    out[1:] = angles[1:] + 0.0  # (np.unwrap adds its all-zero correction)
+    return out
+
+
 def _heading_of_points(xy: np.ndarray, fallback: float) -> np.ndarray:
     if len(xy) < 2:
         return np.full(len(xy), fallback)
-    d = np.gradient(xy, axis=0)
-    return np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
+    d = np.empty_like(xy)  # np.gradient(xy, axis=0), with its arithmetic
+    d[1:-1] = (xy[2:] - xy[:-2]) / 2.0
+    d[0] = xy[1] - xy[0]
+    d[-1] = xy[-1] - xy[-2]
+    return _unwrap(np.arctan2(d[:, 1], d[:, 0]))
 
 
 def _build_path(
     base_xy: np.ndarray, base_heading: np.ndarray, lane: Polyline | None, extension_m: float
 ) -> _Path:
     """The base points (ego frame) followed by an extension along ``lane`` or with the final curvature."""
-    seg = np.linalg.norm(np.diff(base_xy, axis=0), axis=1)
+    seg = segment_lengths(base_xy)
     s = np.concatenate([[0.0], np.cumsum(seg)])
-    s, xy, heading = _dedupe(s, base_xy, np.unwrap(base_heading))
+    s, xy, heading = _dedupe(s, base_xy, _unwrap(base_heading))
     s_end, end_xy, end_h = float(s[-1]), xy[-1], float(heading[-1])
     u = np.arange(1.0, extension_m + 1.0, 1.0)
     ext_xy: np.ndarray | None = None
@@ -181,7 +194,7 @@ def _build_path(
     ext_line = np.concatenate([end_xy[None], ext_xy])
     ext_h = _heading_of_points(ext_line, end_h)
     ext_h += 2.0 * np.pi * np.round((end_h - ext_h[0]) / (2.0 * np.pi))  # continue the unwrapped heading
-    ext_s = s_end + np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(ext_line, axis=0), axis=1))])
+    ext_s = s_end + np.concatenate([[0.0], np.cumsum(segment_lengths(ext_line))])
     all_s, all_xy, all_h = _dedupe(
         np.concatenate([s, ext_s[1:]]), np.concatenate([xy, ext_xy]), np.concatenate([heading, ext_h[1:]])
     )
@@ -191,7 +204,7 @@ def _build_path(
 def _recentred(base_xy: np.ndarray, lane: Polyline, blend_m: float) -> np.ndarray:
     """``base_xy`` moved smoothly onto the lane centerline over ``blend_m`` of arc length (none at the
     ego)."""
-    seg = np.linalg.norm(np.diff(base_xy, axis=0), axis=1)
+    seg = segment_lengths(base_xy)
     s = np.concatenate([[0.0], np.cumsum(seg)])
     _, lat, h = lane.project(base_xy)
     w = smoothstep(s / blend_m)
@@ -296,8 +309,9 @@ class _Scene:
         forecast: AgentForecast,
         map_data: MapData | None,
         pose: np.ndarray,
+        logged_states: SimulatedStates | None = None,
     ) -> None:
-        sim = simulate(logged[None], ego)
+        sim = simulate(logged[None], ego) if logged_states is None else logged_states
         self.logged_states = sim  # the logged drive as the scorer simulates it
         self.forecast = forecast
         self.lane: Polyline | None = None  # the lane centerline ahead, ego frame
@@ -307,6 +321,8 @@ class _Scene:
         v = np.nan_to_num(np.asarray(ego.velocity_mps, dtype=np.float64))
         self.v0 = float(np.hypot(v[0], v[1]))
         self.speed_log_fine = np.interp(_T_FINE, _T_SIM, sim.speed_mps[0])  # logged speed profile
+        self.accel_log_fine = np.gradient(self.speed_log_fine, _DT)  # ... and its rate of change
+        self.speed_cap = max(SPEED_CAP_MPS, float(self.speed_log_fine.max()))  # (never below the logged one)
         self.base_xy = np.stack([sim.x_m[0], sim.y_m[0]], axis=-1)  # logged path at 10 Hz
         self.base_heading = sim.heading_rad[0]
         self._paths: dict[bool, _Path] = {}
@@ -322,7 +338,7 @@ class _Scene:
                 base = _recentred(base, self.lane, max(CENTRE_BLEND_MIN_M, 2.0 * self.v0))
                 heading = _heading_of_points(base, 0.0)
                 heading[0] = self.base_heading[0]
-            seg = np.linalg.norm(np.diff(base, axis=0), axis=1).sum()
+            seg = segment_lengths(base).sum()
             self._paths[centred] = _build_path(base, heading, self.lane, extension_m=0.4 * seg + 20.0)
         return self._paths[centred]
 
@@ -395,7 +411,7 @@ def _retime(jobs: Sequence[tuple[_Scene, _Family]]) -> list[np.ndarray]:
     lead_speed2 = per_row([lim.lead_speed2 for lim in limits]).T.copy()
     any_lead = np.isfinite(lead).any(axis=1)  # (T,) a step where some row has a lead
     headway = np.concatenate([f.headway_s for f in fams])
-    caps = [max(SPEED_CAP_MPS, float(sc.speed_log_fine.max())) for sc in scenes]
+    caps = [sc.speed_cap for sc in scenes]
     wanted_cap = np.concatenate([np.minimum(f.targets, cap) for f, cap in zip(fams, caps)]).T.copy()  # (T, C)
     stop = np.full(c, np.inf)
     first_stop = next((k for k, f in enumerate(fams) if f.stop_m is not None), len(fams))
@@ -418,7 +434,7 @@ def _retime(jobs: Sequence[tuple[_Scene, _Family]]) -> list[np.ndarray]:
 
     # the logged profile, which the tracker works on the offset from, and the acceleration bounds
     v_ref = per_row([sc.speed_log_fine for sc in scenes]).T.copy()  # (T, C)
-    a_ref = per_row([np.gradient(sc.speed_log_fine, _DT) for sc in scenes]).T.copy()
+    a_ref = per_row([sc.accel_log_fine for sc in scenes]).T.copy()
     accel_lo = np.minimum(-MAX_DECEL_MPS2 - a_ref, 0.0)  # (or at least no further out than the logged one)
     accel_hi = np.maximum(MAX_ACCEL_MPS2 - a_ref, 0.0)
     s = np.zeros(c)
@@ -590,11 +606,14 @@ def _pick(idx: np.ndarray, result: ScoreResult, strength: np.ndarray) -> int:
     return int(tied[np.argmax(strength[tied])])
 
 
-def _to_style_trajectory(cand: _Candidate, scores: dict[str, float | None]) -> StyleTrajectory:
+def _to_style_trajectory(
+    cand: _Candidate, scores: dict[str, float | None], features: np.ndarray
+) -> StyleTrajectory:
+    """The kept candidate with its scores and its (4,) ``trajectory_features`` row (``features_dict``'s)."""
     return StyleTrajectory(
         style=cand.style,
         poses=np.asarray(cand.poses, dtype=np.float64),
-        features=features_dict(cand.poses),
+        features={name: float(features[i]) for i, name in enumerate(FEATURE_NAMES)},
         rule=cand.rule,
         params=dict(cand.params),
         scores=scores,
@@ -644,10 +663,12 @@ class _Keyframe:
         use_map: MapData | None,
         pose: np.ndarray,
         scorer: ScorerMode,
+        logged_states: SimulatedStates | None = None,
     ) -> None:
+        """``logged_states``: ``simulate(logged[None], ego)``, when already known."""
         self.token, self.timestamp_ns, self.ego, self.logged = token, timestamp_ns, ego, logged
         self.forecast, self.map, self.pose, self.scorer = forecast, use_map, pose, scorer
-        scene = _Scene(ego, logged, forecast, use_map, pose)
+        scene = _Scene(ego, logged, forecast, use_map, pose, logged_states)
         self.scene = scene
         self.families = [
             _aggressive(scene, AGGRESSIVE_SCALES, AGGRESSIVE_BLEND_S, fallback=False),
@@ -695,7 +716,8 @@ def _keep(kf: _Keyframe, pool: list[_Candidate], poses: np.ndarray, result: Scor
     """The pool of one keyframe from its scored candidates ``pool`` ((N, 8, 3) ``poses``)."""
     token = kf.token
     normal = pool[0]
-    mean_speed = trajectory_features(poses)[:, Feature.MEAN_SPEED_MPS]
+    features = trajectory_features(poses)  # (N, 4), row by row what features_dict computes
+    mean_speed = features[:, Feature.MEAN_SPEED_MPS]
     comfortable = result.comfort == 1.0
     clean = _clean(result)
     is_agg = np.array([c.style is Style.AGGRESSIVE for c in pool])
@@ -740,9 +762,9 @@ def _keep(kf: _Keyframe, pool: list[_Candidate], poses: np.ndarray, result: Scor
                 log.warning("style pool %s: even the mildest conservative fallback fails comfort", token)
 
     trajectories = (
-        _to_style_trajectory(pool[agg_idx], result.as_dict(agg_idx)),
-        _to_style_trajectory(normal, result.as_dict(0)),
-        _to_style_trajectory(pool[con_idx], result.as_dict(con_idx)),
+        _to_style_trajectory(pool[agg_idx], result.as_dict(agg_idx), features[agg_idx]),
+        _to_style_trajectory(normal, result.as_dict(0), features[0]),
+        _to_style_trajectory(pool[con_idx], result.as_dict(con_idx), features[con_idx]),
     )
     log.debug(
         "style pool %s: aggressive %s %s, conservative %s %s",
@@ -780,35 +802,34 @@ def style_pools_for_sequence(
     mode = ScorerMode(scorer)
     use_map = map if map is not None and not map.is_empty else None
     out: list[StylePool | None] = [None] * len(ego_states)
-    pending: list[tuple[int, _Keyframe]] = []
-
-    def flush() -> None:  # drive the pending keyframes' candidates together, then choose per keyframe
-        jobs = [(kf.scene, f) for _, kf in pending for f in kf.families]
-        driven = iter(_retime(jobs))
-        kfs = [kf for _, kf in pending]
-        chosen = _choose_all(kfs, [[next(driven) for _ in kf.families] for kf in kfs])
-        for (i, _), pool in zip(pending, chosen):
-            out[i] = pool
-        pending.clear()
-
-    for i, ego in enumerate(ego_states):
-        if not _has_full_future(ego_states, i):
-            continue
-        future_states = ego_states[i + 1 : i + 1 + TRAJ_STEPS]
-        logged = global_to_local_se2(ego.world_pose_se2, np.stack([e.world_pose_se2 for e in future_states]))
-        if mode is ScorerMode.ORACLE:
-            forecast = oracle_forecast(
-                agents[i], ego, [(e, a) for e, a in zip(future_states, agents[i + 1 : i + 1 + TRAJ_STEPS])]
+    oracle = OracleFrames(ego_states, agents) if mode is ScorerMode.ORACLE else None  # (oracle_forecast's)
+    keyframes = [i for i in range(len(ego_states)) if _has_full_future(ego_states, i)]
+    for c in range(0, len(keyframes), _RETIME_CHUNK):
+        chunk = keyframes[c : c + _RETIME_CHUNK]
+        egos = [ego_states[i] for i in chunk]
+        logged = []
+        for i, ego in zip(chunk, egos):
+            future_poses = np.stack([e.world_pose_se2 for e in ego_states[i + 1 : i + 1 + TRAJ_STEPS]])
+            logged.append(global_to_local_se2(ego.world_pose_se2, future_poses))
+        # the logged drives simulated together, one scene each (every row as simulate() gives it alone)
+        logged_states = simulate_scenes(np.stack(logged), egos, np.arange(len(chunk) + 1))
+        kfs = []
+        for k, (i, ego) in enumerate(zip(chunk, egos)):
+            if oracle is not None:
+                forecast = oracle.forecast(i, range(i + 1, i + 1 + TRAJ_STEPS))
+            else:
+                forecast = causal_forecast(agents[i])
+            pose, sim = ego.world_pose_se2, logged_states.rows(slice(k, k + 1))
+            kfs.append(
+                _Keyframe(
+                    ego.token, int(ego.timestamp_ns), ego, logged[k], forecast, use_map, pose, mode, sim
+                )
             )
-        else:
-            forecast = causal_forecast(agents[i])
-        kf = _Keyframe(
-            ego.token, int(ego.timestamp_ns), ego, logged, forecast, use_map, ego.world_pose_se2, mode
-        )
-        pending.append((i, kf))
-        if len(pending) >= _RETIME_CHUNK:
-            flush()
-    flush()
+        # drive the keyframes' candidates together, then choose per keyframe
+        driven = iter(_retime([(kf.scene, f) for kf in kfs for f in kf.families]))
+        chosen = _choose_all(kfs, [[next(driven) for _ in kf.families] for kf in kfs])
+        for i, pool in zip(chunk, chosen):
+            out[i] = pool
     built = sum(p is not None for p in out)
     log.info("style pools: %d of %d keyframes (the rest lack a full 4 s future)", built, len(out))
     return out

@@ -9,7 +9,8 @@ Two builders, one per :class:`ScorerMode`:
   frame, moved into the current ego frame and interpolated to 10 Hz per track id, as NAVSIM's metric cache
   does (``navsim/planning/metric_caching/metric_cache_processor.py::_interpolate_gt_observation`` with
   ``metric_caching_utils.py::StateInterpolator``: linear in x, y, unwrapped heading and velocity; a track
-  exists from its first to its last sighting, box size of its first sighting).
+  exists from its first to its last sighting, box size of its first sighting). For many keyframes of one log,
+  :class:`OracleFrames` prepares every frame once and gives the same forecasts.
 
 Agent velocities in :class:`~d3moe_logs.records.Agents` are read as ground velocities expressed in the ego
 frame of their keyframe (NAVSIM's annotations), so moving them between frames is a rotation only.
@@ -165,109 +166,149 @@ def oracle_forecast(
     horizon; here a single sighting is valid at its own time step only (a car leaving the sensor range does
     not become a parked car for 4 s).
     """
-    origin = ego_now.world_pose_se2
-    t0 = int(ego_now.timestamp_ns)
-    frames: list[tuple[float, np.ndarray, Agents]] = [(0.0, origin, agents_now)]
-    for ego_k, agents_k in future:
-        frames.append(((int(ego_k.timestamp_ns) - t0) * 1e-9, ego_k.world_pose_se2, agents_k))
+    frames = OracleFrames([ego_now, *(e for e, _ in future)], [agents_now, *(a for _, a in future)])
+    return frames.forecast(0, range(1, len(future) + 1))
 
-    # every sighting as a row (time, x, y, yaw, vx, vy) in the current ego frame, with its track's index;
-    # tracks are numbered in order of first sighting, which also gives their size and class
-    kept: list[tuple[int, np.ndarray, float, np.ndarray]] = []  # (frame, rows kept, time, pose)
-    track_of_row: list[int] = []
-    index: dict[str, int] = {}
-    order: list[str] = []
-    first: list[tuple[float, float, str]] = []
-    for k, (time_s, pose_k, agents_k) in enumerate(frames):
-        if len(agents_k) == 0:
-            continue
-        b = agents_k.boxes
-        seen: set[str] = set()
-        keep: list[int] = []
-        for i, raw_id in enumerate(agents_k.track_ids):
-            tid = raw_id if raw_id else f"\x00untracked:{k}:{i}"
-            if tid in seen:
-                log.debug("track %r appears twice at keyframe %d; keeping the first box", tid, k)
+
+class OracleFrames:
+    """The frames of a log, prepared for :func:`oracle_forecast` of many of its keyframes: each frame's
+    boxes are deduplicated per track id and moved into the world once, not once per keyframe that sees them.
+    :meth:`forecast` gives exactly what :func:`oracle_forecast` gives for the same frames."""
+
+    def __init__(self, egos: Sequence[EgoState], agents: Sequence[Agents]) -> None:
+        if len(egos) != len(agents):
+            raise ValueError(f"{len(egos)} ego states but {len(agents)} agent frames")
+        self._times_ns = [int(e.timestamp_ns) for e in egos]
+        self._poses = [np.asarray(e.world_pose_se2, dtype=np.float64) for e in egos]
+        code_of: dict[str, int] = {}
+        self._track_ids: list[str] = []  # per code ("" for an untracked box)
+        # every kept box of the log, frame after frame (frame k: rows frame_start[k]:frame_start[k + 1])
+        codes: list[int] = []
+        world: list[np.ndarray] = []  # per frame (R_k, 5): x, y, yaw in the world, velocity in its ego frame
+        size: list[np.ndarray] = []  # per frame (R_k, 2): length, width
+        self._names: list[str] = []
+        counts: list[int] = []
+        for k, agents_k in enumerate(agents):
+            keep: list[int] = []
+            seen: set[str] = set()
+            for i, raw_id in enumerate(agents_k.track_ids):
+                tid = raw_id if raw_id else f"\x00untracked:{k}:{i}"
+                if tid in seen:
+                    log.debug("track %r appears twice at keyframe %d; keeping the first box", tid, k)
+                    continue
+                seen.add(tid)
+                if tid not in code_of:
+                    code_of[tid] = len(self._track_ids)
+                    self._track_ids.append("" if tid.startswith("\x00untracked:") else tid)
+                keep.append(i)
+                codes.append(code_of[tid])
+            counts.append(len(keep))
+            if not keep:
                 continue
-            seen.add(tid)
-            if tid not in index:
-                index[tid] = len(order)
-                order.append(tid)
-                first.append((float(b[i, BoxColumn.LENGTH]), float(b[i, BoxColumn.WIDTH]), agents_k.names[i]))
-            keep.append(i)
-            track_of_row.append(index[tid])
-        kept.append((k, np.asarray(keep, dtype=np.int64), time_s, np.asarray(pose_k, dtype=np.float64)))
+            rows = np.asarray(keep, dtype=np.int64)
+            b = agents_k.boxes
+            x0, y0, h0 = self._poses[k]
+            c, s = np.cos(h0), np.sin(h0)
+            px, py, ph = b[rows, BoxColumn.X], b[rows, BoxColumn.Y], b[rows, BoxColumn.YAW]
+            v = agents_k.velocities_mps[rows, :2]
+            world.append(
+                np.stack(
+                    [
+                        x0 + c * px - s * py,  # local_to_global_se2
+                        y0 + s * px + c * py,
+                        wrap_angle(ph + h0),
+                        np.nan_to_num(v[:, 0]),
+                        np.nan_to_num(v[:, 1]),
+                    ],
+                    axis=-1,
+                )
+            )
+            size.append(b[rows][:, [BoxColumn.LENGTH, BoxColumn.WIDTH]])
+            self._names += [agents_k.names[i] for i in keep]
+        self._counts = np.asarray(counts, dtype=np.int64)
+        self._frame_start = np.concatenate([[0], np.cumsum(self._counts)]).astype(np.int64)
+        self._codes = np.asarray(codes, dtype=np.int64)
+        self._world = np.concatenate(world) if world else np.zeros((0, 5))
+        self._size = np.concatenate(size) if size else np.zeros((0, 2))
+        self._is_vehicle = np.array([n == "vehicle" for n in self._names], dtype=bool)
+        self._is_static = np.array([is_static_class(n) for n in self._names], dtype=bool)
 
-    t = _times_s()
-    n = len(order)
-    boxes = np.zeros((n, SIM_STEPS, len(ForecastColumn)))
-    velocities = np.zeros((n, SIM_STEPS, 2))
-    valid = np.zeros((n, SIM_STEPS), dtype=bool)
-    if n:
-        samples = _sightings_in_frame(
-            origin, [(frames[k][2], keep, t_k, pose) for k, keep, t_k, pose in kept]
+    def forecast(self, now: int, future: Sequence[int]) -> AgentForecast:
+        """:func:`oracle_forecast` of frame ``now`` with the frames ``future`` (indices into the log)."""
+        origin = self._poses[now]
+        frames = [k for k in [now, *future] if self._counts[k] > 0]
+        count = self._counts[frames]
+        rows = np.repeat(self._frame_start[frames] - (np.cumsum(count) - count), count) + np.arange(
+            count.sum()
         )
-        track = np.asarray(track_of_row, dtype=np.int64)
-        srt = np.lexsort((samples[:, 0], track))  # by track, then time (stable: frame order breaks ties)
-        samples, track = samples[srt], track[srt]
-        count = np.bincount(track, minlength=n)
-        start = np.cumsum(count) - count
-        slot = np.arange(len(track)) - start[track]
-        # (n, S) per track, padded with its last sample (zero steps: nothing to unwrap or interpolate)
-        pad = np.repeat((start + count - 1)[:, None], int(count.max()), axis=1)
-        pad[track, slot] = np.arange(len(track))
-        per_track = samples[pad]  # (n, S, 6)
-        per_track[..., 3] = np.unwrap(per_track[..., 3], axis=1)
-        times = np.where(np.arange(pad.shape[1])[None] < count[:, None], per_track[..., 0], np.inf)
-        eps = 1e-6
-        t_last = per_track[np.arange(n), count - 1, 0]
-        valid[:] = (t[None] >= per_track[:, :1, 0] - eps) & (t[None] <= t_last[:, None] + eps)
-        values = _interp_rows(t, times, per_track[..., 1:], count)  # (n, 41, 5): x, y, yaw, vx, vy
-        boxes[:, :, ForecastColumn.X] = values[..., 0]
-        boxes[:, :, ForecastColumn.Y] = values[..., 1]
-        boxes[:, :, ForecastColumn.YAW] = wrap_angle(values[..., 2])
-        velocities[:] = values[..., 3:]
-        boxes[:, :, ForecastColumn.LENGTH] = np.array([f[0] for f in first])[:, None]
-        boxes[:, :, ForecastColumn.WIDTH] = np.array([f[1] for f in first])[:, None]
-    names = [f[2] for f in first]
-    track_ids = tuple("" if tid.startswith("\x00untracked:") else tid for tid in order)
-    static = np.array([is_static_class(nm) for nm in names], dtype=bool)
-    velocities[static] = 0.0  # static objects do not move (their logged jitter is not motion)
-    return AgentForecast.build(boxes, velocities, valid, names, track_ids, ScorerMode.ORACLE)
+        codes = self._codes[rows]
+        # tracks are numbered in order of first sighting, which also gives their size and class
+        _, first_row, code_rank = np.unique(codes, return_index=True, return_inverse=True)
+        order = np.argsort(first_row)
+        first_row = rows[first_row[order]]  # (n,) the first sighting of each track (a row of the log)
+        track = np.empty(len(order), dtype=np.int64)
+        track[order] = np.arange(len(order))
+        track = track[code_rank.reshape(-1)]
+        n = len(first_row)
+        t = _times_s()
+        boxes = np.zeros((n, SIM_STEPS, len(ForecastColumn)))
+        velocities = np.zeros((n, SIM_STEPS, 2))
+        valid = np.zeros((n, SIM_STEPS), dtype=bool)
+        if n:
+            t0 = self._times_ns[now]
+            times = [(self._times_ns[k] - t0) * 1e-9 for k in frames]
+            turns = [(np.cos(d), np.sin(d)) for d in (float(self._poses[k][2] - origin[2]) for k in frames)]
+            samples = _sightings_in_frame(
+                origin, self._world[rows], np.repeat(times, count), np.repeat(np.array(turns), count, axis=0)
+            )
+            srt = np.lexsort((samples[:, 0], track))  # by track, then time (stable: frame order breaks ties)
+            samples, track = samples[srt], track[srt]
+            per_track_count = np.bincount(track, minlength=n)
+            start = np.cumsum(per_track_count) - per_track_count
+            slot = np.arange(len(track)) - start[track]
+            # (n, S) per track, padded with its last sample (zero steps: nothing to unwrap or interpolate)
+            pad = np.repeat((start + per_track_count - 1)[:, None], int(per_track_count.max()), axis=1)
+            pad[track, slot] = np.arange(len(track))
+            per_track = samples[pad]  # (n, S, 6)
+            per_track[..., 3] = np.unwrap(per_track[..., 3], axis=1)
+            sampled = np.arange(pad.shape[1])[None] < per_track_count[:, None]
+            sample_times = np.where(sampled, per_track[..., 0], np.inf)
+            eps = 1e-6
+            t_last = per_track[np.arange(n), per_track_count - 1, 0]
+            valid[:] = (t[None] >= per_track[:, :1, 0] - eps) & (t[None] <= t_last[:, None] + eps)
+            values = _interp_rows(t, sample_times, per_track[..., 1:], per_track_count)  # (n, 41, 5)
+            boxes[:, :, ForecastColumn.X] = values[..., 0]
+            boxes[:, :, ForecastColumn.Y] = values[..., 1]
+            boxes[:, :, ForecastColumn.YAW] = wrap_angle(values[..., 2])
+            velocities[:] = values[..., 3:]
+            boxes[:, :, ForecastColumn.LENGTH] = self._size[first_row, 0][:, None]
+            boxes[:, :, ForecastColumn.WIDTH] = self._size[first_row, 1][:, None]
+        static = self._is_static[first_row]
+        velocities[static] = 0.0  # static objects do not move (their logged jitter is not motion)
+        return AgentForecast(
+            boxes=boxes,
+            velocities_mps=velocities,
+            valid=valid,
+            names=tuple(self._names[r] for r in first_row.tolist()),
+            track_ids=tuple(self._track_ids[c] for c in self._codes[first_row].tolist()),
+            mode=ScorerMode.ORACLE,
+            is_vehicle=self._is_vehicle[first_row],
+            is_static=static,
+        )
 
 
 def _sightings_in_frame(
-    origin: np.ndarray, frames: Sequence[tuple[Agents, np.ndarray, float, np.ndarray]]
+    origin: np.ndarray, world: np.ndarray, time_s: np.ndarray, turn: np.ndarray
 ) -> np.ndarray:
-    """(R, 6) rows (time, x, y, yaw, vx, vy) in ``origin``'s frame of the boxes ``rows`` of each frame's
-    agents (given in the frame of ``pose``): :func:`local_to_global_se2` then :func:`global_to_local_se2`,
-    with the same per-frame trigonometry, for every frame at once."""
-    per_row: list[np.ndarray] = []
-    for agents, keep, time_s, pose in frames:
-        x0, y0, h0 = pose
-        dyaw = float(pose[2] - origin[2])
-        consts = [time_s, x0, y0, h0, np.cos(h0), np.sin(h0), np.cos(dyaw), np.sin(dyaw)]
-        b = agents.boxes[keep]
-        v = agents.velocities_mps[keep, :2]
-        per_row.append(
-            np.concatenate(
-                [
-                    np.broadcast_to(np.array(consts, dtype=np.float64), (len(keep), len(consts))),
-                    b[:, [BoxColumn.X, BoxColumn.Y, BoxColumn.YAW]],
-                    v,
-                ],
-                axis=1,
-            )
-        )
-    r = np.concatenate(per_row)
-    time_s, x0, y0, h0, c, s, cd, sd, px, py, ph, vx, vy = r.T
-    wx = x0 + c * px - s * py  # local_to_global_se2
-    wy = y0 + s * px + c * py
-    wh = wrap_angle(ph + h0)
+    """(R, 6) rows (time, x, y, yaw, vx, vy) in ``origin``'s frame of (R, 5) ``world`` sightings (x, y, yaw
+    in the world, then the velocity in the ego frame of their keyframe), taken at ``time_s`` (R,) from a
+    keyframe turned by ``turn`` (R, 2: cos, sin) from the origin's heading: :func:`global_to_local_se2` of
+    the poses, the velocities rotated."""
+    cd, sd = turn[:, 0], turn[:, 1]
+    wx, wy, wh, vx, vy = world.T
     ox, oy, oh = np.asarray(origin, dtype=np.float64)
     oc, os_ = np.cos(oh), np.sin(oh)
     dx, dy = wx - ox, wy - oy  # global_to_local_se2
-    vx, vy = np.nan_to_num(vx), np.nan_to_num(vy)
     return np.stack(
         [
             time_s,
@@ -310,5 +351,6 @@ __all__ = [
     "ScorerMode",
     "causal_forecast",
     "is_static_class",
+    "OracleFrames",
     "oracle_forecast",
 ]

@@ -30,6 +30,9 @@ from d3moe_logs.scoring.paths import LaneIndex, Polyline, SegmentGrid, lane_inde
 from d3moe_logs.scoring.simulate import SimulatedStates, footprint_corners
 
 _ALIGNED_RAD = np.pi / 2.0
+# cells of the map's lane grid: smaller than a lane's half width, so a footprint centre meets fewer segments
+# that are out of its reach (registering each segment in more cells is paid once per map)
+_LANE_GRID_CELL_M = 1.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -83,6 +86,7 @@ def map_geometry(map_data: MapData) -> MapGeometry:
     grid = SegmentGrid(
         [index.lines[i] for i in lane_of_line],  # type: ignore[misc]
         [index.lanes[i].width_m / 2.0 for i in lane_of_line],
+        cell_m=_LANE_GRID_CELL_M,
     )
     geom = MapGeometry(drivable, core, intersections, index, grid, lane_of_line)
     _GEOMETRY[map_data] = geom

@@ -6,6 +6,7 @@ and says where it differs.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import IntEnum
 from functools import cached_property
@@ -45,7 +46,7 @@ from d3moe_logs.scoring.constants import (
 )
 from d3moe_logs.scoring.forecast import AgentForecast, ForecastColumn
 from d3moe_logs.scoring.map_areas import EgoAreas
-from d3moe_logs.scoring.paths import Polyline
+from d3moe_logs.scoring.paths import Polyline, SegmentGrid
 from d3moe_logs.scoring.savgol import savgol_matrix
 from d3moe_logs.scoring.simulate import SimulatedStates, blockwise_matmul
 
@@ -310,8 +311,12 @@ def _first_per_pair(n_idx: np.ndarray, a_idx: np.ndarray, j_idx: np.ndarray, n_a
     return order[first]
 
 
-def _columns_per_chunk(n_rows: int, n_agents: int) -> int:
-    """How many states (columns) one broad-phase pass takes, within :data:`_PAIR_BUDGET`."""
+def _columns_per_chunk(rows: np.ndarray, n_agents: int, layout: SceneLayout | None) -> int:
+    """How many states (columns) one broad-phase pass over the candidates ``rows`` takes, within
+    :data:`_PAIR_BUDGET` (the broad phase runs scene by scene: its largest scene's candidates count)."""
+    n_rows = (
+        len(rows) if layout is None or len(rows) == 0 else int(np.bincount(layout.scene_of_row[rows]).max())
+    )
     return max(1, _PAIR_BUDGET // max(1, n_rows * n_agents))
 
 
@@ -388,7 +393,7 @@ def no_at_fault_collision(
         rows = np.flatnonzero(nc > NC_SCORE_AGENT)  # a candidate at the lowest score cannot change any more
         if len(rows) == 0:
             break
-        ts = np.arange(t0, min(n_t, t0 + _columns_per_chunk(len(rows), a_scene)))
+        ts = np.arange(t0, min(n_t, t0 + _columns_per_chunk(rows, a_scene, layout)))
         t0 = int(ts[-1]) + 1
         n_idx, a_idx, j_idx = finder.pairs(cx[:, ts], cy[:, ts], h[:, ts], ts, active, rows)
         if len(n_idx) == 0:
@@ -463,7 +468,7 @@ def time_to_collision(
         rows = np.flatnonzero(ttc > 0.0)  # a candidate already at 0 is settled
         if len(rows) == 0:
             break
-        js = np.arange(j0, min(n_cols, j0 + _columns_per_chunk(len(rows), a_scene)))
+        js = np.arange(j0, min(n_cols, j0 + _columns_per_chunk(rows, a_scene, layout)))
         j0 = int(js[-1]) + 1
         t, k = t_of[js], k_of[js]
         push = states.speed_mps[:, t] * k * SIM_DT_S  # (N, J)
@@ -521,7 +526,52 @@ def lane_keeping(states: SimulatedStates, centerline: Polyline, areas: EgoAreas)
 
 def lane_keeping_of_centres(centres: np.ndarray, centerline: Polyline, inside: np.ndarray) -> np.ndarray:
     """:func:`lane_keeping` from the (N, T, 2) footprint centres and (N, T) "in an intersection"."""
-    exceed = ~centerline.near_mask(centres, LANE_KEEPING_DEVIATION_M)
+    return _lane_keeping_of_exceed(~centerline.near_mask(centres, LANE_KEEPING_DEVIATION_M), inside)
+
+
+def lane_keeping_of_scenes(
+    centres: np.ndarray, centerlines: Sequence[Polyline | None], inside: np.ndarray, row_start: np.ndarray
+) -> np.ndarray:
+    """:func:`lane_keeping_of_centres` of several scenes at once: scene k owns the rows ``row_start[k]:row_start[k
+    + 1]`` of the (N, T, 2) centres and is kept to ``centerlines[k]`` (ego frame); NaN for the rows of a scene
+    without one. The stretches of the centerlines near their scenes' centres share one grid, each seen by its
+    own scene's centres only (:class:`~d3moe_logs.scoring.paths.SegmentGrid` groups)."""
+    n, n_t = centres.shape[:2]
+    out = np.full(n, np.nan)
+    near = np.zeros((n, n_t), dtype=bool)
+    stretches: list[Polyline] = []
+    group_rows: list[np.ndarray] = []
+    scored = np.zeros(n, dtype=bool)
+    r = LANE_KEEPING_DEVIATION_M
+    for k, line in enumerate(centerlines):
+        r0, r1 = int(row_start[k]), int(row_start[k + 1])
+        if line is None or r1 == r0:
+            continue
+        scored[r0:r1] = True
+        # (the segments near the scene's centres, as Polyline.near_mask picks them: none farther can hold one)
+        flat = centres[r0:r1].reshape(-1, 2)
+        seg_lo, seg_hi = line.segment_boxes
+        lo, hi = flat.min(axis=0), flat.max(axis=0)
+        segs = np.flatnonzero(np.all((seg_hi + r >= lo) & (seg_lo - r <= hi), axis=1))
+        if len(segs) == 0:
+            continue
+        first, last = int(segs[0]), int(segs[-1])
+        stretches.append(Polyline(line.points[first : last + 2], line.cumulative_m[first : last + 2]))
+        group_rows.append(np.arange(r0, r1))
+    if stretches:
+        grid = SegmentGrid(stretches, np.full(len(stretches), r), groups=np.arange(len(stretches)))
+        rows = np.concatenate(group_rows)
+        group = np.repeat(np.arange(len(stretches)), [len(g) * n_t for g in group_rows])
+        p_idx, _, _ = grid.near(centres[rows].reshape(-1, 2), group_of_point=group)
+        hit = np.zeros(len(rows) * n_t, dtype=bool)
+        hit[p_idx] = True
+        near[rows] = hit.reshape(len(rows), n_t)
+    out[scored] = _lane_keeping_of_exceed(~near[scored], inside[scored])
+    return out
+
+
+def _lane_keeping_of_exceed(exceed: np.ndarray, inside: np.ndarray) -> np.ndarray:
+    """LK per row from the (N, T) "farther than 0.5 m from the centerline" and "in an intersection"."""
     need = int(np.ceil(LANE_KEEPING_WINDOW_S / SIM_DT_S - 1e-9))
     count = exceed & ~inside  # extends the run
     reset = ~exceed & ~inside  # ends it

@@ -12,7 +12,7 @@ from __future__ import annotations
 import logging
 import weakref
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
@@ -32,11 +32,19 @@ log = logging.getLogger(__name__)
 
 _MIN_SEGMENT_M = 1e-6
 _CHUNK_ELEMENTS = 1 << 21  # points x segments evaluated at once by Polyline.project
-_DENSE_PROJECT_ELEMENTS = 1 << 14  # below this many points x segments Polyline.project tests them all
+_DENSE_PROJECT_ELEMENTS = 1 << 13  # below this many points x segments Polyline.project tests them all
 _PROJECT_MARGIN_M = 10.0  # ... else it first searches the segments this close to the points' bounding box
 _DENSE_GRID_CELLS = 1 << 20  # a SegmentGrid with at most this many cells keeps a cell table
 _DENSE_NEAR_ELEMENTS = 1 << 17  # project_near handles fewer points x segments than this in one dense pass
 _GRID_CHUNK_POINTS = 2048  # SegmentGrid.near handles this many points at a time
+
+
+def segment_lengths(points: np.ndarray) -> np.ndarray:
+    """(M - 1,) the distances between consecutive (M, 2) points: ``np.linalg.norm(np.diff(points, axis=0),
+    axis=1)`` bit for bit (the same squares, summed in the same order), without its overhead."""
+    d = points[1:] - points[:-1]
+    d *= d
+    return np.sqrt(d[:, 0] + d[:, 1])
 
 
 class SortedPoints:
@@ -75,15 +83,21 @@ class Polyline:
     def from_points(cls, points: np.ndarray) -> Polyline | None:
         """The polyline through ``points`` (consecutive duplicates dropped), or None if shorter than 1 mm."""
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-        pts = pts[np.all(np.isfinite(pts), axis=1)]
+        finite = np.isfinite(pts).all(axis=1)
+        if not finite.all():
+            pts = pts[finite]
         if len(pts) < 2:
             return None
-        keep = np.ones(len(pts), dtype=bool)
-        keep[1:] = np.linalg.norm(np.diff(pts, axis=0), axis=1) > _MIN_SEGMENT_M
-        pts = pts[keep]
-        if len(pts) < 2:
-            return None
-        cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+        seg = segment_lengths(pts)
+        long = seg > _MIN_SEGMENT_M
+        if not long.all():
+            pts = pts[np.concatenate([[True], long])]
+            if len(pts) < 2:
+                return None
+            seg = segment_lengths(pts)
+        cum = np.empty(len(pts))
+        cum[0] = 0.0
+        np.cumsum(seg, out=cum[1:])
         if cum[-1] < 1e-3:
             return None
         return cls(pts, cum)
@@ -101,7 +115,7 @@ class Polyline:
         return out
 
     @cached_property
-    def _segment_boxes(self) -> tuple[np.ndarray, np.ndarray]:
+    def segment_boxes(self) -> tuple[np.ndarray, np.ndarray]:
         """(M - 1, 2) lower and upper corners of each segment's bounding box."""
         return np.minimum(self.points[:-1], self.points[1:]), np.maximum(self.points[:-1], self.points[1:])
 
@@ -143,7 +157,7 @@ class Polyline:
             return s_out.reshape(shape), lat_out.reshape(shape), np.zeros(shape)
         lo_xy = flat.min(axis=0) - _PROJECT_MARGIN_M
         hi_xy = flat.max(axis=0) + _PROJECT_MARGIN_M
-        seg_lo, seg_hi = self._segment_boxes
+        seg_lo, seg_hi = self.segment_boxes
         near = np.flatnonzero(np.all((seg_hi >= lo_xy) & (seg_lo <= hi_xy), axis=1))
         if len(near) == 0 or len(near) == n_seg:
             self._project_into(flat, np.arange(n_seg), s_out, lat_out, seg_out)
@@ -316,7 +330,7 @@ class Polyline:
         found = np.zeros(len(flat), dtype=bool)
         if len(flat) == 0:
             return found.reshape(pts.shape[:-1])
-        seg_lo, seg_hi = self._segment_boxes
+        seg_lo, seg_hi = self.segment_boxes
         lo, hi = flat.min(axis=0), flat.max(axis=0)
         segs = np.flatnonzero(np.all((seg_hi + radius_m >= lo) & (seg_lo - radius_m <= hi), axis=1))
         if len(segs) == 0:
@@ -361,12 +375,25 @@ class SegmentGrid:
     then tested against the segments of its own cell only. A point within r of a segment lies in that grown
     box, so no segment is missed: the answers equal :meth:`Polyline.project_near`'s, which tests every
     segment near the points' bounding box. Among equally near segments of one polyline the first counts.
+
+    With ``groups`` (L,) (small non-negative integers) each polyline belongs to a group, every group has a
+    grid of its own, and a point only meets the polylines of the group :meth:`near` names for it: the
+    polylines of many scenes (each in its own frame) tested in one pass, none seeing another's.
     """
 
     def __init__(
-        self, lines: Sequence[Polyline], radii_m: Sequence[float] | np.ndarray, *, cell_m: float | None = None
+        self,
+        lines: Sequence[Polyline],
+        radii_m: Sequence[float] | np.ndarray,
+        *,
+        cell_m: float | None = None,
+        groups: Sequence[int] | np.ndarray | None = None,
     ) -> None:
         radii = np.asarray(radii_m, dtype=np.float64).reshape(len(lines))
+        group_of_line = (
+            np.zeros(len(lines), dtype=np.int64) if groups is None else np.asarray(groups, np.int64)
+        )
+        self.n_groups = int(group_of_line.max()) + 1 if len(lines) else 1
         n_seg = np.array([len(line.points) - 1 for line in lines], dtype=np.int64)
         self.n_lines = len(lines)
         self.line_of = np.repeat(np.arange(len(lines)), n_seg)  # (S,) polyline of each segment
@@ -412,7 +439,10 @@ class SegmentGrid:
         cx = ilo[piece, 0] + j % span[piece, 0]
         cy = ilo[piece, 1] + j // span[piece, 0]
         n_s = max(1, len(a))
-        pairs = np.sort((cx * int(self.n_cells[1]) + cy) * n_s + seg_of_piece[piece])  # (cell, segment) keys
+        self._cells_per_group = int(self.n_cells[0]) * int(self.n_cells[1])
+        group = group_of_line[self.line_of[seg_of_piece[piece]]]
+        cell_key = group * self._cells_per_group + cx * int(self.n_cells[1]) + cy
+        pairs = np.sort(cell_key * n_s + seg_of_piece[piece])  # (cell, segment) keys
         if len(pairs):
             pairs = pairs[np.concatenate([[True], pairs[1:] != pairs[:-1]])]
         cell = pairs // n_s
@@ -423,7 +453,7 @@ class SegmentGrid:
         self.cell_start = starts
         self.cell_end = np.append(starts[1:], len(pairs))
         self.cell_segs = pairs % n_s
-        n_cells_total = int(self.n_cells[0]) * int(self.n_cells[1])
+        n_cells_total = self.n_groups * self._cells_per_group
         self._dense: tuple[np.ndarray, np.ndarray] | None = None  # cell -> (start, count), small grids only
         if 0 < n_cells_total <= _DENSE_GRID_CELLS:
             start = np.zeros(n_cells_total, dtype=np.int64)
@@ -445,11 +475,13 @@ class SegmentGrid:
         flat_ends: bool = False,
         line_mask: np.ndarray | None = None,
         mask_of_point: np.ndarray | None = None,
+        group_of_point: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(point index, segment index, squared distance) of every (point, segment) pair within the segment's
         polyline radius, over (P, 2) ``points``; ``line_mask`` (L,) limits the polylines -- or, with
         ``mask_of_point`` (P,), ``line_mask`` is (M, L) and point p may only meet the polylines of row
-        ``mask_of_point[p]``. With ``flat_ends`` a point beyond either end of its polyline does not count (as
+        ``mask_of_point[p]``. ``group_of_point`` (P,): the group whose polylines each point meets (default
+        group 0). With ``flat_ends`` a point beyond either end of its polyline does not count (as
         :meth:`Polyline.project_near`). Pairs come sorted by point, then segment."""
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
         empty = (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros(0))
@@ -458,7 +490,8 @@ class SegmentGrid:
         if len(pts) > _GRID_CHUNK_POINTS:  # in chunks: the pair arrays stay in cache
             parts = [
                 self.near(pts[lo : lo + _GRID_CHUNK_POINTS], flat_ends=flat_ends, line_mask=line_mask,
-                          mask_of_point=None if mask_of_point is None else mask_of_point[lo : lo + _GRID_CHUNK_POINTS])
+                          mask_of_point=None if mask_of_point is None else mask_of_point[lo : lo + _GRID_CHUNK_POINTS],
+                          group_of_point=None if group_of_point is None else group_of_point[lo : lo + _GRID_CHUNK_POINTS])
                 for lo in range(0, len(pts), _GRID_CHUNK_POINTS)
             ]  # fmt: skip
             offsets = range(0, len(pts), _GRID_CHUNK_POINTS)
@@ -471,6 +504,8 @@ class SegmentGrid:
         inside = np.all((idx >= 0) & (idx < self.n_cells), axis=1)
         p_in = np.flatnonzero(inside)
         key = idx[p_in, 0].astype(np.int64) * int(self.n_cells[1]) + idx[p_in, 1].astype(np.int64)
+        if group_of_point is not None:
+            key += np.asarray(group_of_point, dtype=np.int64)[p_in] * self._cells_per_group
         if self._dense is not None:
             first_of, count = self._dense[0][key], self._dense[1][key]
         else:
@@ -558,11 +593,28 @@ class LaneIndex:
     lines: tuple[Polyline | None, ...]
     bounds: np.ndarray  # (L, 4) xmin, ymin, xmax, ymax (world)
     by_id: dict[str, int]
+    # the extended centerline of each chain of lanes followed so far (read-only polylines), by lane indices
+    chain_paths: dict[tuple[int, ...], Polyline | None] = field(default_factory=dict)
 
     @cached_property
     def half_widths(self) -> np.ndarray:
         """(L,) half the width of each lane."""
         return np.array([lane.width_m for lane in self.lanes]) / 2.0
+
+    @cached_property
+    def segments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Every lane's segments, lane after lane: (S, 2) starts and directions, (S,) squared lengths and
+        headings (each polyline's own arrays), and per lane (L,) its first segment and segment count (0
+        without a polyline)."""
+        lines = [line for line in self.lines if line is not None]
+        count = np.array([0 if line is None else len(line.points) - 1 for line in self.lines], dtype=np.int64)
+        if not lines:
+            return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros_like(count), count
+        a = np.concatenate([line._segments[0] for line in lines])
+        d = np.concatenate([line._segments[1] for line in lines])
+        len2 = np.concatenate([line._segments[2] for line in lines])
+        heading = np.concatenate([line.segment_headings for line in lines])
+        return a, d, len2, heading, np.cumsum(count) - count, count
 
     def near(self, bbox: tuple[float, float, float, float], margin_m: float = 0.0) -> np.ndarray:
         """Indices of lanes whose bounding box (grown by half the lane width + margin) touches ``bbox``."""
@@ -605,19 +657,35 @@ def lane_index(map_data: MapData) -> LaneIndex:
 
 
 def _ego_lane(index: LaneIndex, point: np.ndarray, heading: float) -> int | None:
+    near = index.near((point[0], point[1], point[0], point[1]), margin_m=LANE_SEARCH_LATERAL_MARGIN_M)
+    a, d, len2, seg_heading, first_seg, n_seg = index.segments
+    near = near[n_seg[near] > 0]
+    if len(near) == 0:
+        return None
+    # Polyline.project of the point onto each nearby lane, all lanes in one pass (the same arithmetic)
+    count = n_seg[near]
+    bounds = np.cumsum(count) - count  # each lane's first entry
+    segs = np.repeat(first_seg[near] - bounds, count) + np.arange(int(count.sum()))
+    dx, dy = d[segs, 0], d[segs, 1]
+    rel_x, rel_y = point[0] - a[segs, 0], point[1] - a[segs, 1]
+    u = np.minimum(np.maximum((rel_x * dx + rel_y * dy) / len2[segs], 0.0), 1.0)
+    off_x, off_y = rel_x - u * dx, rel_y - u * dy
+    dist2 = off_x * off_x + off_y * off_y
+    # per lane its first nearest segment (np.argmin's, NaN included)
+    first = np.array(
+        [lo + int(np.argmin(dist2[lo : lo + n])) for lo, n in zip(bounds.tolist(), count.tolist())]
+    )
+    cross = dx[first] * off_y[first] - dy[first] * off_x[first]
+    lat = np.abs(np.sign(cross) * np.sqrt(dist2[first]))
+    dh = np.abs(wrap_angle(heading - seg_heading[segs[first]]))
     best: tuple[float, float, int] | None = None
-    for i in index.near((point[0], point[1], point[0], point[1]), margin_m=LANE_SEARCH_LATERAL_MARGIN_M):
-        line = index.lines[i]
-        if line is None:
-            continue
-        s, lat, seg_heading = line.project(point[None])
-        dh = abs(float(wrap_angle(heading - seg_heading[0])))
+    for i, lat_i, dh_i in zip(near.tolist(), lat.tolist(), dh.tolist()):
         if (
-            abs(lat[0]) > index.lanes[i].width_m / 2.0 + LANE_SEARCH_LATERAL_MARGIN_M
-            or dh > LANE_SEARCH_MAX_HEADING_RAD
+            lat_i > index.lanes[i].width_m / 2.0 + LANE_SEARCH_LATERAL_MARGIN_M
+            or dh_i > LANE_SEARCH_MAX_HEADING_RAD
         ):
             continue
-        key = (abs(float(lat[0])), dh, int(i))
+        key = (lat_i, dh_i, i)
         if best is None or key < best:
             best = key
     return None if best is None else best[2]
@@ -683,7 +751,8 @@ def lane_reference_path(
 
     The ego's lane: the lane whose centerline passes within half its width (+0.75 m) of the ego's footprint
     centre with a direction within 60 degrees of the ego's heading, the closest such. None if there is none.
-    The last few answers are kept in the map's cache (the polylines are read-only).
+    The last few answers are kept in the map's cache, and the path of every chain of lanes in its
+    :class:`LaneIndex` (the polylines are read-only).
     """
     entry = _lane_path_memo(map_data, world_pose_se2, reference_world_xy)
     if "world" not in entry:
@@ -741,8 +810,13 @@ def _lane_reference_path(
         chain.append(nxt)
         pieces.append(line.points)
         ahead += line.length_m
-    path = Polyline.from_points(np.concatenate(pieces))
-    if path is None:
+    key = tuple(chain)  # the path depends on the chain only: neighbouring keyframes share it
+    if key not in index.chain_paths:
+        path = Polyline.from_points(np.concatenate(pieces))
+        if path is not None:
+            path = _read_only(path.extended(back_m=PATH_BACK_EXTENSION_M, forward_m=PATH_FORWARD_EXTENSION_M))
+        index.chain_paths[key] = path
+    found = index.chain_paths[key]
+    if found is None:
         return None
-    path = path.extended(back_m=PATH_BACK_EXTENSION_M, forward_m=PATH_FORWARD_EXTENSION_M)
-    return path, tuple(index.lanes[i].id for i in chain)
+    return found, tuple(index.lanes[i].id for i in chain)

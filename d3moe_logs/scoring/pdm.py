@@ -96,10 +96,31 @@ class ScoreResult:
         return {k: (None if math.isnan(v) else v) for k, v in zip(SCORE_KEYS, values)}
 
 
+_REFERENCE_MEMO_KEY = "scoring.reference_path"
+_REFERENCE_MEMO_SIZE = 64  # the style pool asks twice per keyframe: the logged progress, then scoring
+_REFERENCE_MEMO_NO_MAP: dict[object, tuple[Polyline, Polyline | None, str]] = {}
+
+
 def _reference_path(
     map_data: MapData | None, world_pose: np.ndarray, reference_poses: np.ndarray | None
 ) -> tuple[Polyline, Polyline | None, str]:
-    """Progress path, the lane centerline for LK (or None), the path's name (ego frame)."""
+    """Progress path, the lane centerline for LK (or None), the path's name (ego frame). The last few answers
+    are kept (in the map's cache; without a map, here)."""
+    ref = None if reference_poses is None else np.asarray(reference_poses, dtype=np.float64)
+    pose = np.asarray(world_pose, dtype=np.float64)
+    key = (pose.shape, pose.tobytes(), None if ref is None else (ref.shape, ref.tobytes()))
+    memo = _REFERENCE_MEMO_NO_MAP if map_data is None else map_data._cache.setdefault(_REFERENCE_MEMO_KEY, {})
+    found = memo.get(key)
+    if found is None:
+        found = memo[key] = _find_reference_path(map_data, world_pose, reference_poses)
+        while len(memo) > _REFERENCE_MEMO_SIZE:
+            memo.pop(next(iter(memo)))
+    return found
+
+
+def _find_reference_path(
+    map_data: MapData | None, world_pose: np.ndarray, reference_poses: np.ndarray | None
+) -> tuple[Polyline, Polyline | None, str]:
     if map_data is not None and map_data.lanes:
         ref_world = None
         if reference_poses is not None:
@@ -171,6 +192,30 @@ def _stacked_forecast(forecasts: Sequence[AgentForecast]) -> AgentForecast:
     )
 
 
+def _distinct_rows(states: SimulatedStates, scene_of_row: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(the first row of each distinct (scene, states) in row order, the index among those of every row's
+    twin). Rows are compared bit for bit on what the subscores other than comfort read: x, y, heading and
+    speed."""
+    n = len(scene_of_row)
+    columns = (states.x_m, states.y_m, states.heading_rad, states.speed_mps)
+    # only rows of one scene with the same final speed and final y (bit for bit) can be twins: sort by those,
+    # and compare whole rows within the runs where they agree only
+    probe = (states.speed_mps[:, -1].view(np.int64), states.y_m[:, -1].view(np.int64), scene_of_row)
+    order = np.lexsort(probe)
+    same = np.ones(max(n - 1, 0), dtype=bool)
+    for column in probe:
+        same &= column[order[1:]] == column[order[:-1]]
+    first_of = np.arange(n)  # each row's first twin
+    if same.any():
+        for run in np.split(order, np.flatnonzero(~same) + 1):
+            if len(run) > 1:
+                seen: dict[bytes, int] = {}
+                for i in np.sort(run).tolist():
+                    first_of[i] = seen.setdefault(b"".join(c[i].tobytes() for c in columns), i)
+    keep = np.flatnonzero(first_of == np.arange(n))
+    return keep, np.searchsorted(keep, first_of)
+
+
 def score_scenes(
     scenes: Sequence[ScoringScene],
     *,
@@ -178,7 +223,8 @@ def score_scenes(
 ) -> list[ScoreResult]:
     """:func:`score_trajectories` of several scenes on one map at once, one result per scene, each exactly
     (bit for bit) the one its scene gets alone. Scoring the candidates of many keyframes of a log together
-    saves most of the per-call cost when each has only a few dozen candidates."""
+    saves most of the per-call cost when each has only a few dozen candidates; candidates of a scene that
+    simulate to the same states are scored once."""
     cands = []
     for sc in scenes:
         cand = np.asarray(sc.candidates, dtype=np.float64)
@@ -203,40 +249,54 @@ def score_scenes(
     n_total = int(row_start[-1])
 
     states = simulate_scenes(np.concatenate(cands), [sc.ego for sc in scenes], row_start)
+    comfort_all = metrics.comfort(states, layout)  # every row: its filters are row-count dependent products
+    # the other subscores are functions of a row's states (and its scene): candidates that simulate to the
+    # same states (a time gap with no lead, ...) are scored once, then every row reads its first twin's scores
+    keep, twin_of = _distinct_rows(states, layout.scene_of_row)
+    starts = row_start  # the distinct rows of scene k: starts[k]:starts[k + 1]
+    if len(keep) < n_total:
+        states = states.rows(keep)
+        starts = np.searchsorted(keep, row_start).astype(np.int64)
+        layout = metrics.SceneLayout(starts, agent_start)
     forecast = _stacked_forecast([sc.forecast for sc in scenes])
     areas: EgoAreas | None = None
     if map_used is not None and n_total > 0:
-        areas = ego_areas_of_scenes(states, map_used, np.stack(world_poses), row_start)
+        areas = ego_areas_of_scenes(states, map_used, np.stack(world_poses), starts)
     ignored = metrics.initially_overlapping(states, forecast)
     nc_all, _ = metrics.no_at_fault_collision(states, forecast, areas, ignored, layout)
     ttc_all = metrics.time_to_collision(states, forecast, areas, ignored, layout)
-    comfort_all = metrics.comfort(states, layout)
     centres = states.centers()
-    dac_all = ddc_all = None
+    nan = np.full(len(states), np.nan)
+    dac_all, ddc_all, lk_all = nan, nan.copy(), nan.copy()
     if areas is not None:
         if areas.has_drivable:
             dac_all = metrics.drivable_area_compliance(areas)
         if areas.has_lanes:
             ddc_all = metrics.driving_direction_compliance(states, areas)
+    progress_all = np.zeros(len(states))
+    path_names = []
+    lane_paths: list[Polyline | None] = []  # the centerline each scene's lane keeping is measured against
+    for k, sc in enumerate(scenes):
+        rows = slice(int(starts[k]), int(starts[k + 1]))
+        path, lane_path, path_name = _reference_path(map_used, world_poses[k], sc.reference_poses)
+        path_names.append(path_name)
+        lane_paths.append(lane_path)
+        progress_all[rows] = metrics.progress_of_centres(centres[rows], path)
+        if areas is not None and not areas.scene_has_lanes[k]:
+            ddc_all[rows] = np.nan
+    if areas is not None:
+        lk_all = metrics.lane_keeping_of_scenes(centres, lane_paths, areas.center_in_intersection, starts)
+    nc_all, ttc_all, dac_all, ddc_all, lk_all, progress_all = (
+        a[twin_of] for a in (nc_all, ttc_all, dac_all, ddc_all, lk_all, progress_all)
+    )
 
     out = []
     for k, sc in enumerate(scenes):
         rows = slice(int(row_start[k]), int(row_start[k + 1]))
         n = rows.stop - rows.start
-        path, lane_path, path_name = _reference_path(map_used, world_poses[k], sc.reference_poses)
-        progress = metrics.progress_of_centres(centres[rows], path)
         nc, ttc, comfort = nc_all[rows], ttc_all[rows], comfort_all[rows]
-        nan = np.full(n, np.nan)
-        dac, ddc, lk = nan, nan.copy(), nan.copy()
-        if areas is not None and n > 0:
-            if dac_all is not None:
-                dac = dac_all[rows]
-            if ddc_all is not None and areas.scene_has_lanes[k]:
-                ddc = ddc_all[rows]
-            if lane_path is not None:
-                lk = metrics.lane_keeping_of_centres(
-                    centres[rows], lane_path, areas.center_in_intersection[rows]
-                )
+        dac, ddc, lk, progress = dac_all[rows], ddc_all[rows], lk_all[rows], progress_all[rows]
+        path_name = path_names[k]
 
         multiplier = nc * np.where(np.isnan(dac), 1.0, dac)
         if sc.ep_normaliser_m is None:

@@ -26,7 +26,7 @@ instead, and why:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from enum import IntEnum
 from functools import cached_property, lru_cache
 
@@ -152,6 +152,10 @@ class SimulatedStates:
 
     def __len__(self) -> int:
         return int(self.x_m.shape[0])
+
+    def rows(self, rows: np.ndarray | slice) -> SimulatedStates:
+        """The states of the candidates ``rows`` only (each row's values unchanged)."""
+        return SimulatedStates(**{f.name: getattr(self, f.name)[rows] for f in fields(SimulatedStates)})
 
     @property
     def time_s(self) -> np.ndarray:

@@ -45,6 +45,16 @@ class LogKeyframes:
     has_images: list[set[str]]
     keyframe_hz: float = KEYFRAME_HZ
     map: MapData | None = None  # the log's map (the scorer's DAC/DDC/LK), when it has one
+    _oracle: Any = field(default=None, repr=False, compare=False)  # OracleFrames of the log, made when first asked
+
+    def oracle_frames(self) -> Any:
+        """The log's frames prepared for oracle forecasts (``d3moe_logs.scoring.forecast.OracleFrames``)."""
+        if self._oracle is None:
+            from d3moe_logs.scoring.forecast import OracleFrames
+
+            agents = [a if a is not None else Agents.empty(t) for a, t in zip(self.agents, self.times_ns)]
+            self._oracle = OracleFrames(self.egos, agents)
+        return self._oracle
 
     @classmethod
     def read(cls, path: str | Path) -> LogKeyframes:
@@ -121,29 +131,46 @@ def score_keyframe(
     future exists the oracle scores are added under ``oracle_*`` keys. Returns per-candidate score dicts and
     the mode used.
     """
-    from d3moe_logs.scoring import causal_forecast, oracle_forecast, score_trajectories
+    scored = score_keyframes(lk, [ki], [poses], mode)[0]
+    if scored is None:
+        raise NoFuture(f"{lk.path}: keyframe {ki} has no logged 4 s future for the oracle scorer")
+    return scored
 
-    ego = lk.egos[ki]
-    now = lk.agents[ki]
-    agents = now if now is not None else Agents.empty(lk.times_ns[ki])
-    world = ego.world_pose_se2
-    oracle = None
-    if lk.has_future(ki):
+
+def score_keyframes(
+    lk: LogKeyframes, kis: Sequence[int], poses: Sequence[np.ndarray], mode: str = "causal"
+) -> list[tuple[list[dict[str, float | None]], str] | None]:
+    """:func:`score_keyframe` of several keyframes of one log at once (one scorer call per forecast mode,
+    the same scores bit for bit); None for a keyframe the oracle mode cannot score."""
+    from d3moe_logs.scoring import causal_forecast
+    from d3moe_logs.scoring.pdm import ScoringScene, score_scenes
+
+    def scene(ki: int, cand: np.ndarray, oracle: bool) -> ScoringScene:
+        ego = lk.egos[ki]
+        world = ego.world_pose_se2
+        if not oracle:
+            now = lk.agents[ki]
+            agents = now if now is not None else Agents.empty(lk.times_ns[ki])
+            return ScoringScene(cand, ego, causal_forecast(agents), world)
         future = range(ki + 1, ki + 1 + TRAJ_STEPS)
-        fut = [(lk.egos[j], a) for j in future if (a := lk.agents[j]) is not None]
         ref = global_to_local_se2(world, np.stack([lk.egos[j].world_pose_se2 for j in future]))
-        oracle = score_trajectories(
-            poses, ego, oracle_forecast(agents, ego, fut), map=lk.map, world_pose_se2=world, reference_poses=ref
-        ).as_dicts()
+        return ScoringScene(cand, ego, lk.oracle_frames().forecast(ki, future), world, ref)
+
+    cands = [np.asarray(p, dtype=np.float64) for p in poses]
+    with_future = [j for j, ki in enumerate(kis) if lk.has_future(ki)]
+    oracle: dict[int, list[dict[str, float | None]]] = {}
+    if with_future:
+        results = score_scenes([scene(kis[j], cands[j], True) for j in with_future], map=lk.map)
+        oracle = {j: r.as_dicts() for j, r in zip(with_future, results)}
     if mode == "oracle":
-        if oracle is None:
-            raise NoFuture(f"{lk.path}: keyframe {ki} has no logged 4 s future for the oracle scorer")
-        return oracle, "oracle"
-    causal = score_trajectories(poses, ego, causal_forecast(agents), map=lk.map, world_pose_se2=world).as_dicts()
-    if oracle is not None:
-        for c, o in zip(causal, oracle):
+        return [(oracle[j], "oracle") if j in oracle else None for j in range(len(kis))]
+    out: list[tuple[list[dict[str, float | None]], str] | None] = []
+    for j, r in enumerate(score_scenes([scene(ki, cands[j], False) for j, ki in enumerate(kis)], map=lk.map)):
+        causal = r.as_dicts()
+        for c, o in zip(causal, oracle.get(j, [])):
             c.update({ORACLE_PREFIX + k: v for k, v in o.items()})
-    return causal, "causal"
+        out.append((causal, "causal"))
+    return out
 
 
 @dataclass

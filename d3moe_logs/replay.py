@@ -29,7 +29,7 @@ import numpy as np
 from d3moe_logs import foxglove as fx
 from d3moe_logs import markers
 from d3moe_logs.contract import EGO_FRAME, REPLAY_METADATA_NAME, Schema, Style, Topic
-from d3moe_logs.dataset import LogKeyframes, NoFuture, score_keyframe
+from d3moe_logs.dataset import LogKeyframes, score_keyframes
 from d3moe_logs.errors import ConfigError, TruncatedLogError
 from d3moe_logs.features import command_feature, decode_image, ego_history_features
 from d3moe_logs.planner_api import Planner, PlannerBatch, PlannerOutput
@@ -172,8 +172,10 @@ def plan_log(
             dt = time.perf_counter() - t0
             report.plan_seconds += dt
             t1 = time.perf_counter()
+            poses = np.asarray(out.poses, dtype=np.float64)  # (B, 3, 8, 3)
+            scored = score_keyframes(lk, kis, list(poses), options.scorer)  # the batch in one scorer call
             for row, ki in enumerate(kis):
-                results.append(_one(lk, ki, out, row, dt / len(kis), options, labeler, report))
+                results.append(_one(lk, ki, out, row, dt / len(kis), options, labeler, report, scored[row]))
             report.score_seconds += time.perf_counter() - t1
             if progress is not None:
                 progress(len(kis))
@@ -189,13 +191,14 @@ def _one(
     options: ReplayOptions,
     labeler: Any,
     report: ReplayReport,
+    scored: tuple[list[dict[str, float | None]], str] | None,
 ) -> tuple[PlannerCandidates, PlannerSelection]:
     t = lk.times_ns[ki]
     token = lk.egos[ki].token
     poses = np.asarray(out.poses[row], dtype=np.float64)  # (3, 8, 3)
-    try:
-        scores, mode = score_keyframe(lk, ki, poses, options.scorer)
-    except NoFuture:
+    if scored is not None:
+        scores, mode = scored
+    else:
         scores = [{} for _ in range(3)]
         mode = "oracle"
         report.skipped["oracle scorer: no logged 4 s future (left unscored)"] += 1

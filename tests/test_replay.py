@@ -179,3 +179,35 @@ def test_training_source_scores_styles_with_the_map_and_logged_agents(converted_
     veered = src.score_styles(i, off_road)
     assert veered is not None and all(s["dac"] == 0.0 and s["pdms"] == 0.0 for s in veered)
     assert src.score_styles(without[0], pool) is None
+
+
+def test_keyframes_scored_in_one_call_equal_each_scored_alone(converted_log: Path) -> None:
+    """score_keyframes (replay's batched path) against score_trajectories per keyframe, forecasts made alone."""
+    from d3moe_logs.dataset import LogKeyframes, score_keyframes
+    from d3moe_logs.geometry import global_to_local_se2
+    from d3moe_logs.records import Agents
+    from d3moe_logs.scoring import causal_forecast, oracle_forecast, score_trajectories
+
+    lk = LogKeyframes.read(converted_log)
+    rng = np.random.default_rng(3)
+    kis = list(range(HISTORY_FRAMES - 1, len(lk.times_ns)))
+    t = 0.5 * np.arange(1, 9)
+    poses = []
+    for _ in kis:
+        p = np.zeros((3, 8, 3))
+        p[:, :, 0] = rng.uniform(2.0, 12.0, (3, 1)) * t
+        p[:, :, 1] = rng.uniform(-0.3, 0.3, (3, 1)) * t**2
+        poses.append(p)
+    batch = score_keyframes(lk, kis, poses, "causal")
+    assert any("oracle_pdms" in b[0][0] for b in batch if b) and not all("oracle_pdms" in b[0][0] for b in batch if b)
+    for ki, p, got in zip(kis, poses, batch):
+        ego = lk.egos[ki]
+        agents = lk.agents[ki] or Agents.empty(lk.times_ns[ki])
+        want = score_trajectories(p, ego, causal_forecast(agents), map=lk.map).as_dicts()
+        if lk.has_future(ki):
+            fut = [(lk.egos[j], lk.agents[j]) for j in range(ki + 1, ki + 9)]
+            ref = global_to_local_se2(ego.world_pose_se2, np.stack([e.world_pose_se2 for e, _ in fut]))
+            oracle = score_trajectories(p, ego, oracle_forecast(agents, ego, fut), map=lk.map, reference_poses=ref).as_dicts()  # type: ignore[arg-type]
+            for w, o in zip(want, oracle):
+                w.update({f"oracle_{k}": v for k, v in o.items()})
+        assert got == (want, "causal")

@@ -30,7 +30,7 @@ from d3moe_logs import foxglove as fx
 from d3moe_logs import markers
 from d3moe_logs.contract import EGO_FRAME, REPLAY_METADATA_NAME, Schema, Style, Topic
 from d3moe_logs.dataset import LogKeyframes, score_keyframes
-from d3moe_logs.errors import ConfigError, TruncatedLogError
+from d3moe_logs.errors import ConfigError, ContractError, TruncatedLogError
 from d3moe_logs.features import command_feature, decode_image, ego_history_features
 from d3moe_logs.planner_api import Planner, PlannerBatch, PlannerOutput
 from d3moe_logs.reader import LogReader
@@ -122,11 +122,15 @@ def _batch_inputs(reader: LogReader, lk: LogKeyframes, kis: list[int], planner: 
     cams = planner.cameras
     hw = planner.image_hw
     imgs: dict[str, list[np.ndarray]] = {c: [] for c in cams}
-    for ki in kis:
-        t = lk.times_ns[ki]
-        for kf in reader.iter_keyframes(start_ns=t, end_ns=t + 1, cameras=cams, first_index=ki):
+    # one pass over the batch's time span: each chunk of the file is decompressed once, not once per keyframe
+    wanted = set(kis)
+    start, end = lk.times_ns[kis[0]], lk.times_ns[kis[-1]] + 1
+    for kf in reader.iter_keyframes(start_ns=start, end_ns=end, cameras=cams, first_index=kis[0]):
+        if kf.index in wanted:
             for c in cams:
                 imgs[c].append(decode_image(kf.images[c], hw))
+    if any(len(v) != len(kis) for v in imgs.values()):
+        raise ContractError(f"{reader.name}: keyframes {kis[0]}..{kis[-1]} could not all be read back with their images")
     return PlannerBatch(
         images={c: np.stack(v) for c, v in imgs.items()},
         ego_history=np.stack([ego_history_features(lk.history(ki)) for ki in kis]),

@@ -112,6 +112,23 @@ def test_header_parsing_matches_rosbags_for_ros1_and_cdr() -> None:
         assert m.header_from_raw(raw, 1 if ser == "serialize_ros1" else 2) == (1_700_000_000_123_456_789, "cam0")
 
 
+@pytest.mark.parametrize("frame_id", ["", "c", "cam0", "camera_front"])  # every alignment of what follows
+@pytest.mark.parametrize("fmt", ["", "jpeg", "png", "rgb8; jpeg compressed bgr8"])
+def test_compressed_image_read_raw_matches_rosbags(frame_id: str, fmt: str) -> None:
+    from rosbags.typesys import Stores, get_typestore
+
+    for store, ser, version in ((get_typestore(Stores.ROS1_NOETIC), "serialize_ros1", 1), (get_typestore(Stores.LATEST), "serialize_cdr", 2)):
+        t = store.types
+        stamp = t["builtin_interfaces/msg/Time"](sec=5, nanosec=6)
+        hdr = t["std_msgs/msg/Header"](seq=1, stamp=stamp, frame_id=frame_id) if version == 1 else t["std_msgs/msg/Header"](stamp=stamp, frame_id=frame_id)
+        for payload in (b"", b"\xff\xd8\xff\xe0jfif", b"\x89PNG\r\n\x1a\n" + bytes(range(200))):
+            msg = t[CIMG](header=hdr, format=fmt, data=np.frombuffer(payload, np.uint8))
+            raw = bytes(getattr(store, ser)(msg, CIMG))
+            assert m.compressed_image_from_raw(raw, version) == m.compressed_image(getattr(store, ser.replace("serialize", "deserialize"))(raw, CIMG))
+            with pytest.raises(SourceError):
+                m.compressed_image_from_raw(raw[:-1] if payload else raw[: len(raw) - 5], version)
+
+
 def _straight_then_turn(turn: float) -> PoseTrack:
     """A path 10 m straight along x, then a quarter circle of radius 15 m to the left (turn > 0) or right."""
     pts, yaws = [], []

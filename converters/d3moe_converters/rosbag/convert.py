@@ -582,11 +582,14 @@ def _write_keyframe(w: LogWriter, plan: Plan, kf: KeyframePlan, pool: StylePool 
 
 def _image_bytes(src: RosbagSource, conn: Any, raw: bytes, quality: int) -> tuple[bytes, str, int, int, bool]:
     """(bytes, format, width, height, was_encoded) of one source image message."""
-    msg = src.deserialize(raw, conn.msgtype, topic=conn.topic)
     if conn.msgtype == COMPRESSED_IMAGE:
-        data, fmt = m.compressed_image(msg)
+        try:
+            data, fmt = m.compressed_image_from_raw(raw, src.ros_version)
+        except SourceError:  # let the full decoder say what is wrong with it
+            data, fmt = m.compressed_image(src.deserialize(raw, conn.msgtype, topic=conn.topic))
         w, h = image_size(data)
         return data, fmt, w, h, False
+    msg = src.deserialize(raw, conn.msgtype, topic=conn.topic)
     img = m.raw_image_bgr(msg)
     return m.encode_jpeg(img, quality), "jpeg", int(msg.width), int(msg.height), True
 

@@ -182,6 +182,37 @@ def image_format(data: bytes, declared: str = "") -> str:
     return low or "jpeg"
 
 
+def compressed_image_from_raw(raw: bytes | memoryview, ros_version: int) -> tuple[bytes, str]:
+    """:func:`compressed_image` of a serialized ``sensor_msgs/CompressedImage``, read without decoding it.
+
+    After the header come ``string format`` and ``uint8[] data``. ROS1: each a ``uint32`` length, then the
+    bytes. CDR: the same, each length aligned to 4 bytes from the start of the payload (byte 4), and the
+    string's length counting its terminating NUL.
+    """
+    _, _, pos = split_header(raw, ros_version)
+    try:
+        if ros_version == 1:
+            (n,) = struct.unpack_from("<I", raw, pos)
+            fmt = bytes(raw[pos + 4 : pos + 4 + n])
+            pos += 4 + n
+            (size,) = struct.unpack_from("<I", raw, pos)
+            pos += 4
+        else:
+            endian = "<" if raw[1] == 1 else ">"
+            pos = 4 + -(-(pos - 4) // 4) * 4
+            (n,) = struct.unpack_from(endian + "I", raw, pos)
+            fmt = bytes(raw[pos + 4 : pos + 4 + max(0, n - 1)])
+            pos = 4 + -(-(pos + 4 + n - 4) // 4) * 4
+            (size,) = struct.unpack_from(endian + "I", raw, pos)
+            pos += 4
+    except struct.error as exc:
+        raise SourceError(f"CompressedImage too short ({len(raw)} bytes)") from exc
+    if pos + size > len(raw):
+        raise SourceError(f"CompressedImage data runs past the message ({len(raw)} bytes)")
+    data = bytes(raw[pos : pos + size])
+    return data, image_format(data, fmt.decode("utf-8", "replace"))
+
+
 def compressed_image(msg: Any) -> tuple[bytes, str]:
     """(bytes exactly as logged, foxglove format) of a ``sensor_msgs/CompressedImage``."""
     data = bytes(np.asarray(msg.data, dtype=np.uint8).tobytes())

@@ -129,9 +129,12 @@ class _Path:
         kappa = np.abs(np.gradient(heading, grid))
         kappa = np.convolve(kappa, np.ones(5) / 5.0, mode="same")  # 2.5 m moving average
         raw = np.sqrt(LAT_ACCEL_LIMIT_MPS2 / np.maximum(kappa, 1e-6)).tolist()
-        g = grid.tolist()
-        for i in range(len(g) - 2, -1, -1):  # brake in time for the tighter bends ahead
-            raw[i] = min(raw[i], math.sqrt(raw[i + 1] ** 2 + 2.0 * CURVE_BRAKE_MPS2 * (g[i + 1] - g[i])))
+        # brake in time for the tighter bends ahead; the grid steps are exactly _CURVE_GRID_M
+        room2 = 2.0 * CURVE_BRAKE_MPS2 * _CURVE_GRID_M
+        ahead = raw[-1]
+        for i in range(len(raw) - 2, -1, -1):
+            here = min(raw[i], math.sqrt(ahead**2 + room2))
+            raw[i] = ahead = here
         return grid, np.array(raw)
 
 
@@ -217,32 +220,38 @@ def _lead(path: _Path, forecast: AgentForecast) -> tuple[np.ndarray, np.ndarray]
     speed along the path); inf and 0 where there is none."""
     line = path.polyline()
     n_fine = len(_T_FINE)
+    no_lead = np.full(n_fine, np.inf), np.zeros(n_fine)
     if line is None or len(forecast) == 0:
-        return np.full(n_fine, np.inf), np.zeros(n_fine)
+        return no_lead
     boxes = forecast.boxes  # (A, 41, 5)
     half = boxes[..., ForecastColumn.WIDTH] / 2.0 + EGO_HALF_WIDTH_M + 0.3
     # only states within the corridor's reach of the path can be in it: test them against its bounding box,
     # then against the bounding boxes of stretches of it, all grown by that reach
     reach = float(half.max()) if half.size else 0.0
     xy = boxes[..., :2]
+    x, y = boxes[..., 0], boxes[..., 1]  # (A, 41) each
     pts = line.points
-    near = forecast.valid & np.all((xy >= pts.min(axis=0) - reach) & (xy <= pts.max(axis=0) + reach), axis=-1)
+    (lo_x, lo_y), (hi_x, hi_y) = (pts.min(axis=0) - reach).tolist(), (pts.max(axis=0) + reach).tolist()
+    near = forecast.valid & (x >= lo_x) & (x <= hi_x) & (y >= lo_y) & (y <= hi_y)
     idx = np.flatnonzero(near)
     if len(idx):
         cut = np.append(np.arange(0, len(pts) - 1, _LEAD_STRETCH), len(pts) - 1)
         lo = np.minimum(np.minimum.reduceat(pts[:-1], cut[:-1]), pts[cut[1:]]) - reach  # (K, 2)
         hi = np.maximum(np.maximum.reduceat(pts[:-1], cut[:-1]), pts[cut[1:]]) + reach
-        q = xy.reshape(-1, 2)[idx][:, None, :]
-        idx = idx[np.any(np.all((q >= lo) & (q <= hi), axis=-1), axis=-1)]
+        qx, qy = x.reshape(-1)[idx][:, None], y.reshape(-1)[idx][:, None]
+        in_box = (qx >= lo[:, 0]) & (qx <= hi[:, 0]) & (qy >= lo[:, 1]) & (qy <= hi[:, 1])  # (Q, K)
+        idx = idx[in_box.any(axis=1)]
+    if len(idx) == 0:
+        return no_lead
     s = np.full(near.size, np.nan)
     lat = np.full(near.size, np.nan)
     seg_heading = np.zeros(near.size)
-    if len(idx):
-        s[idx], lat[idx], seg_heading[idx] = line.project(xy.reshape(-1, 2)[idx])
+    s[idx], lat[idx], seg_heading[idx] = line.project(xy.reshape(-1, 2)[idx])
     s, lat, seg_heading = s.reshape(near.shape), lat.reshape(near.shape), seg_heading.reshape(near.shape)
-    rear = s - boxes[..., ForecastColumn.LENGTH] / 2.0
     inside = forecast.valid & (np.abs(lat) < half) & (s > 0.0) & (s < path.s[-1] - 1e-6)
-    rear = np.where(inside, rear, np.inf)
+    if not inside.any():
+        return no_lead
+    rear = np.where(inside, s - boxes[..., ForecastColumn.LENGTH] / 2.0, np.inf)
     nearest = np.argmin(rear, axis=0)  # (41,)
     cols = np.arange(rear.shape[1])
     lead_s = rear[nearest, cols]
@@ -482,10 +491,19 @@ def _retime(jobs: Sequence[tuple[_Scene, _Family]]) -> list[np.ndarray]:
         v = v_new
         if i in knot_of:
             s_knots[:, knot_of[i]] = s
+    # the poses at the knots, each path (most are shared by several families of a keyframe) sampled once
+    rows_of_path: dict[int, list[int]] = {}
+    for k, f in enumerate(fams):
+        rows_of_path.setdefault(id(f.path), []).append(k)
+    poses = np.empty((c, len(_KNOT_IDX), 3))
+    for ks in rows_of_path.values():
+        rows = np.concatenate([np.arange(starts[k], ends[k]) for k in ks])
+        xy, heading = fams[ks[0]].path.at(s_knots[rows])
+        poses[rows, :, :2] = xy
+        poses[rows, :, 2] = heading
+    poses[..., 2] = wrap_angle(poses[..., 2])
     for k, job in enumerate(order):
-        path = fams[k].path
-        xy, heading = path.at(s_knots[starts[k] : ends[k]])
-        out[job] = np.concatenate([xy, wrap_angle(heading)[..., None]], axis=-1)
+        out[job] = poses[starts[k] : ends[k]].copy()
     return out
 
 

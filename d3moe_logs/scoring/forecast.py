@@ -270,7 +270,7 @@ class OracleFrames:
             pad = np.repeat((start + per_track_count - 1)[:, None], int(per_track_count.max()), axis=1)
             pad[track, slot] = np.arange(len(track))
             per_track = samples[pad]  # (n, S, 6)
-            per_track[..., 3] = np.unwrap(per_track[..., 3], axis=1)
+            per_track[..., 3] = _unwrap_rows(per_track[..., 3])
             sampled = np.arange(pad.shape[1])[None] < per_track_count[:, None]
             sample_times = np.where(sampled, per_track[..., 0], np.inf)
             eps = 1e-6
@@ -322,14 +322,25 @@ def _sightings_in_frame(
     )
 
 
+def _unwrap_rows(angles: np.ndarray) -> np.ndarray:
+    """``np.unwrap(angles, axis=1)`` of a 2-D float64 array, bit for bit; quick when no step reaches pi."""
+    if not (np.abs(angles[:, 1:] - angles[:, :-1]) < np.pi).all():
+        return np.unwrap(angles, axis=1)
+    out = angles.copy()
+    out[:, 1:] = angles[:, 1:] + 0.0  # (np.unwrap adds its all-zero correction)
+    return out
+
+
 def _interp_rows(x: np.ndarray, xp: np.ndarray, fp: np.ndarray, count: np.ndarray) -> np.ndarray:
     """(n, len(x), C): ``np.interp(x, xp[a, :count[a]], fp[a, :count[a], c])`` for every row a and column c
     at once, with numpy's own arithmetic (the same cases, the same rounding). ``xp`` (n, S) sorted, padded
     with +inf; ``fp`` (n, S, C)."""
     n, width = xp.shape
-    j = np.sum(xp[:, None, :] <= x[None, :, None], axis=2) - 1  # (n, X) last sample at or before x
+    j = np.full((n, len(x)), -1, dtype=np.int64)  # (n, X) last sample at or before x
+    for k in range(width):
+        j += xp[:, k : k + 1] <= x
     rows = np.arange(n)[:, None]
-    j0 = np.clip(j, 0, width - 1)
+    j0 = np.maximum(j, 0)  # (j < width)
     j1 = np.minimum(j0 + 1, width - 1)
     x0, x1 = xp[rows, j0][..., None], xp[rows, j1][..., None]  # (n, X, 1)
     y0, y1 = fp[rows, j0], fp[rows, j1]  # (n, X, C)
@@ -340,8 +351,10 @@ def _interp_rows(x: np.ndarray, xp: np.ndarray, fp: np.ndarray, count: np.ndarra
     last = (count - 1)[:, None]
     out = np.where((j >= last)[..., None], fp[rows, last], out)
     out = np.where((j < 0)[..., None], fp[:, :1], out)
-    for a, col in zip(*np.nonzero(np.isnan(out).any(axis=1))):  # numpy retries the other end on a NaN
-        out[a, :, col] = np.interp(x, xp[a, : count[a]], fp[a, : count[a], col])
+    nan = np.isnan(out)
+    if nan.any():
+        for a, col in zip(*np.nonzero(nan.any(axis=1))):  # numpy retries the other end on a NaN
+            out[a, :, col] = np.interp(x, xp[a, : count[a]], fp[a, : count[a], col])
     return out
 
 

@@ -181,16 +181,17 @@ class Polyline:
     def _project_dense(self, flat: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """:meth:`_project_into` against every segment in one pass: (arc length, lateral offset, segment)."""
         a, d, seg_len2, seg_len = self._segments
-        rel = flat[:, None, :] - a[None, :, :]  # (P, S, 2)
-        u = np.minimum(np.maximum(np.einsum("psk,sk->ps", rel, d) / seg_len2, 0.0), 1.0)
-        off = rel - u[..., None] * d[None]
-        dist2 = np.einsum("psk,psk->ps", off, off)
+        dx, dy = d[:, 0], d[:, 1]
+        rel_x = flat[:, :1] - a[:, 0]  # (P, S)
+        rel_y = flat[:, 1:] - a[:, 1]
+        u = np.minimum(np.maximum((rel_x * dx + rel_y * dy) / seg_len2, 0.0), 1.0)
+        off_x = rel_x - u * dx
+        off_y = rel_y - u * dy
+        dist2 = off_x * off_x + off_y * off_y
         best = np.argmin(dist2, axis=1)
         rows = np.arange(len(flat))
         s = self.cumulative_m[best] + u[rows, best] * seg_len[best]
-        ob = off[rows, best]
-        db = d[best]
-        cross = db[:, 0] * ob[:, 1] - db[:, 1] * ob[:, 0]
+        cross = dx[best] * off_y[rows, best] - dy[best] * off_x[rows, best]
         return s, np.sign(cross) * np.sqrt(dist2[rows, best]), best
 
     def _project_into(
@@ -200,21 +201,23 @@ class Polyline:
         a = self.points[segs]  # (S, 2)
         d = self.points[segs + 1] - a
         seg_len2 = np.einsum("sk,sk->s", d, d)
+        ax, ay, dx, dy = a[:, 0], a[:, 1], d[:, 0], d[:, 1]
         dist_out = np.empty(len(flat))
         step = max(1, _CHUNK_ELEMENTS // max(1, len(a)))
         for lo in range(0, len(flat), step):
             p = flat[lo : lo + step]  # (P, 2)
-            rel = p[:, None, :] - a[None, :, :]  # (P, S, 2)
-            u = np.clip(np.einsum("psk,sk->ps", rel, d) / seg_len2, 0.0, 1.0)
-            off = rel - u[..., None] * d[None]
-            dist2 = np.einsum("psk,psk->ps", off, off)
+            # x and y apart, (P, S) each: the arithmetic of einsum's dot products, without its overhead
+            rel_x = p[:, :1] - ax
+            rel_y = p[:, 1:] - ay
+            u = np.clip((rel_x * dx + rel_y * dy) / seg_len2, 0.0, 1.0)
+            off_x = rel_x - u * dx
+            off_y = rel_y - u * dy
+            dist2 = off_x * off_x + off_y * off_y
             best = np.argmin(dist2, axis=1)
             rows = np.arange(len(p))
             ub = u[rows, best]
             s_out[lo : lo + step] = self.cumulative_m[segs[best]] + ub * np.sqrt(seg_len2[best])
-            ob = off[rows, best]
-            db = d[best]
-            cross = db[:, 0] * ob[:, 1] - db[:, 1] * ob[:, 0]
+            cross = dx[best] * off_y[rows, best] - dy[best] * off_x[rows, best]
             dist = np.sqrt(dist2[rows, best])
             lat_out[lo : lo + step] = np.sign(cross) * dist
             seg_out[lo : lo + step] = segs[best]
@@ -353,7 +356,8 @@ class Polyline:
         sq = np.clip(np.asarray(s, dtype=np.float64), 0.0, self.length_m)
         x = np.interp(sq, self.cumulative_m, self.points[:, 0])
         y = np.interp(sq, self.cumulative_m, self.points[:, 1])
-        seg = np.clip(np.searchsorted(self.cumulative_m, sq, side="right") - 1, 0, len(self.points) - 2)
+        seg = np.searchsorted(self.cumulative_m, sq, side="right") - 1
+        seg = np.minimum(np.maximum(seg, 0), len(self.points) - 2)
         return np.stack([x, y], axis=-1), self.segment_headings[seg]
 
     def to_frame(self, origin_se2: np.ndarray) -> Polyline:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import pickle
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -77,6 +77,18 @@ def navsim_frame(i: int, *, log_name: str = "log-a", speed: float = 8.0, yaw_rat
             "track_tokens": ["t1", "t2"],
         }
     return frame
+
+
+@pytest.fixture
+def one_cpu_thread() -> Iterator[None]:
+    """torch on one thread for the model tests (``pytestmark = pytest.mark.usefixtures("one_cpu_thread")``):
+    their tensors are small, so one thread is faster and immune to OpenMP stalls on a loaded machine."""
+    import torch
+
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
 
 
 @pytest.fixture

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -31,14 +30,7 @@ from d3moe_model.routing import fit_routing  # noqa: E402
 from d3moe_model.synthetic import SyntheticKeyframeSource  # noqa: E402
 from d3moe_model.testing import random_inputs, random_model  # noqa: E402
 
-
-@pytest.fixture(autouse=True)
-def _one_cpu_thread() -> Iterator[None]:
-    """These tensors are small: one thread is faster, and immune to OpenMP stalls on a loaded machine."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_cpu_thread")  # conftest.py
 
 
 @pytest.fixture(scope="module")

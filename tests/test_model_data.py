@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -18,14 +17,7 @@ from d3moe_model.network import D3MoE  # noqa: E402
 from d3moe_model.normalization import Normalization, poses_to_increments_np  # noqa: E402
 from d3moe_model.synthetic import SyntheticKeyframeSource  # noqa: E402
 
-
-@pytest.fixture(autouse=True)
-def _one_cpu_thread() -> Iterator[None]:
-    """These tensors are small: one thread is faster, and immune to OpenMP stalls on a loaded machine."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_cpu_thread")  # conftest.py
 
 
 class ListSource:

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-
 import pytest
 
 torch = pytest.importorskip("torch")
@@ -11,14 +9,7 @@ torch = pytest.importorskip("torch")
 from d3moe_model.diffusion import GaussianDiffusion  # noqa: E402
 from d3moe_model.inference import scene_noise  # noqa: E402
 
-
-@pytest.fixture(autouse=True)
-def _one_cpu_thread() -> Iterator[None]:
-    """These tensors are small: one thread is faster, and immune to OpenMP stalls on a loaded machine."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_cpu_thread")  # conftest.py
 
 
 @pytest.mark.parametrize("schedule", ["cosine", "linear"])

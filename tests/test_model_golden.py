@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import json
 import sys
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -30,14 +29,7 @@ from d3moe_model.routing import fit_routing  # noqa: E402
 from d3moe_model.testing import random_inputs, random_model  # noqa: E402
 from d3moe_model.train import TrainStep, soft_label_tensors  # noqa: E402
 
-
-@pytest.fixture(autouse=True)
-def _one_cpu_thread() -> Iterator[None]:
-    """These tensors are small: one thread is faster, and immune to OpenMP stalls on a loaded machine."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_cpu_thread")  # conftest.py
 
 
 GOLDEN = Path(__file__).parent / "golden" / "tiny_outputs.json"

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import socket
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -20,14 +19,7 @@ from d3moe_model.data import RepeatedSource  # noqa: E402
 from d3moe_model.synthetic import SyntheticKeyframeSource  # noqa: E402
 from d3moe_model.train import EpochReport, TrainProgress, train  # noqa: E402
 
-
-@pytest.fixture(autouse=True)
-def _one_cpu_thread() -> Iterator[None]:
-    """These tensors are small: one thread is faster, and immune to OpenMP stalls on a loaded machine."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_cpu_thread")  # conftest.py
 
 
 # The learning test runs at 32x64 pixels: resolution only scales the backbone's cost, and the targets

@@ -30,7 +30,8 @@ PROFILE = ""  # not a ROS profile: our own channels are protobuf + JSON
 
 
 class MessageSink:
-    """The contract-level calls shared by every writer, built on its ``schema_id``/``channel_id``/``write``."""
+    """The contract-level calls shared by every writer, built on its ``schema_id``/``channel_id``/``write``; as a
+    context manager it closes the file on success and aborts it on an exception."""
 
     def __init__(self) -> None:
         self._proto_schema_data: dict[str, bytes] = {}
@@ -44,6 +45,22 @@ class MessageSink:
 
     def write(self, channel_id: int, data: bytes, *, log_time_ns: int, publish_time_ns: int | None = None, sequence: int = 0) -> None:
         raise NotImplementedError
+
+    def close(self) -> None:
+        """Finish the file and put it in place."""
+        raise NotImplementedError
+
+    def abort(self) -> None:
+        """Drop everything written; the target is left as it was."""
+        raise NotImplementedError
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
 
     def json_channel(self, topic: str, schema_name: str) -> int:
         cid = self._topic_channels.get((topic, schema_name))
@@ -119,14 +136,6 @@ class LogWriter(MessageSink):
         if self._metadata is not None:
             self._writer.add_metadata(METADATA_NAME, self._metadata.to_record())
         return self
-
-    def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        if exc_type is None:
-            self.close()
-        else:
-            self.abort()
 
     def close(self) -> None:
         assert self._writer is not None and self._stream is not None

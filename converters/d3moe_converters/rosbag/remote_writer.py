@@ -16,7 +16,6 @@ from __future__ import annotations
 import multiprocessing as mp
 import sys
 from pathlib import Path
-from types import TracebackType
 from typing import Any
 
 from d3moe_logs.errors import D3moeError
@@ -88,14 +87,6 @@ class RemoteLogWriter(MessageSink):
     # -- lifecycle -------------------------------------------------------------------------------
     def __enter__(self) -> RemoteLogWriter:
         return self
-
-    def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        if exc_type is None:
-            self.close()
-        else:
-            self.abort()
 
     def _send(self) -> None:
         if not self._ops:

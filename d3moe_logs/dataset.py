@@ -309,10 +309,8 @@ class McapKeyframeSource:
         """Oracle scores (NAVSIM's non-reactive PDMS and its parts) of sample ``i``'s (3, 8, 3) ego-frame
         trajectories, with the log's map when it has one; None where the log lacks the 4 s future."""
         li, ki = self.index.entries[i]
-        lk = self.index.logs[li]
-        if not lk.has_future(ki):
-            return None
-        return score_keyframe(lk, ki, np.asarray(poses, dtype=np.float64), "oracle")[0]
+        scored = score_keyframes(self.index.logs[li], [ki], [poses], "oracle")[0]
+        return None if scored is None else scored[0]
 
     def close(self) -> None:
         for r in self._readers.values():

@@ -56,15 +56,16 @@ class StylePoolWorkers:
     def __init__(
         self,
         egos: Sequence[EgoState],
-        agents: Sequence[Agents],
+        agents: Sequence[Agents | None],  # None: no detections at that keyframe (scored as no agents)
         *,
         map: MapData | None = None,  # (shadows the builtin: the converters' keyword)
         workers: int = 1,
         chunk: int = CHUNK_KEYFRAMES,
     ) -> None:
         n = len(egos)
+        filled = [a if a is not None else Agents.empty(e.timestamp_ns) for e, a in zip(egos, agents)]
         self._bounds = [(a, min(n, a + chunk)) for a in range(0, n, chunk)]
-        self._tasks = [(list(egos[a : b + TRAJ_STEPS]), list(agents[a : b + TRAJ_STEPS]), b - a) for a, b in self._bounds]
+        self._tasks = [(list(egos[a : b + TRAJ_STEPS]), filled[a : b + TRAJ_STEPS], b - a) for a, b in self._bounds]
         self._map = map
         self._chunk = chunk
         self._pool: ProcessPoolExecutor | None = None

@@ -25,7 +25,6 @@ from d3moe_logs.errors import D3moeError
 from d3moe_logs.logbuild import ContractFrame, image_size, log_extent, write_frame, write_map
 from d3moe_logs.maps import MapData, load_map
 from d3moe_logs.metadata import LogMetadata
-from d3moe_logs.records import Agents
 from d3moe_logs.style_workers import StylePoolWorkers, default_workers
 from d3moe_logs.writer import LogWriter
 
@@ -116,7 +115,7 @@ def convert_log(
             pools = stack.enter_context(
                 StylePoolWorkers(
                     [f.ego for f in frames],
-                    [f.agents if f.agents is not None else Agents.empty(f.log_time_ns) for f in frames],
+                    [f.agents for f in frames],
                     map=m,
                     workers=pool_workers,
                 )

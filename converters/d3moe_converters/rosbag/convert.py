@@ -626,7 +626,7 @@ def write_log(
             pools = stack.enter_context(
                 StylePoolWorkers(
                     [kf.ego for kf in plan.keyframes],
-                    [kf.agents if kf.agents is not None else Agents.empty(kf.t_ns) for kf in plan.keyframes],
+                    [kf.agents for kf in plan.keyframes],
                     workers=opts.workers or default_workers(),
                 )
             )

@@ -13,7 +13,8 @@ data-section CRC; ``test_chunked_writer_writes_what_the_library_writes``), but
   the next chunk fills; chunks are written in order, at most ``max_pending`` of them wait, so memory stays
   at a few chunks.
 
-Every other record is serialised by the mcap library's own record classes.
+Message index records are packed the same way; every other record is serialised by the mcap library's own
+record classes.
 """
 
 from __future__ import annotations
@@ -35,7 +36,6 @@ from mcap.records import (
     DataEnd,
     Footer,
     Header,
-    MessageIndex,
     Metadata,
     MetadataIndex,
     Schema,
@@ -48,9 +48,11 @@ _MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, s
 _MESSAGE_FIXED = _MESSAGE_HEAD.size - 9  # the record's own bytes before the data
 _CHUNK_HEAD = struct.Struct("<QQQI")  # message start time, end time, uncompressed size, uncompressed CRC
 COMPRESSIONS = ("zstd", "lz4", "")
+_SLACK = 256 * 1024  # beyond the chunk size, so a chunk's last message rarely needs the buffer grown
+_KEEP_BUFFER_BYTES = 64 * 1024 * 1024  # a buffer grown past this (one huge message) is not kept
 
 
-def _compress(data: bytearray, compression: str) -> tuple[bytes, int]:
+def _compress(data: memoryview, compression: str) -> tuple[bytes | memoryview, int]:
     """(compressed bytes, CRC32 of the uncompressed bytes): the worker thread's job."""
     crc = zlib.crc32(data)
     if compression == "zstd":
@@ -61,14 +63,16 @@ def _compress(data: bytearray, compression: str) -> tuple[bytes, int]:
         import lz4.frame  # type: ignore[import-not-found, unused-ignore]
 
         return lz4.frame.compress(data), crc
-    return bytes(data), crc
+    return data, crc  # written as it is, before its buffer is used again
 
 
 @dataclass
 class _Chunk:
-    """A chunk being filled: its records, message time range and per-channel message index."""
+    """A chunk being filled: its records (the first ``size`` bytes of ``buf``), message time range and
+    per-channel message index."""
 
-    data: bytearray = field(default_factory=bytearray)
+    buf: bytearray
+    size: int = 0
     messages: int = 0
     start_time: int = 0
     end_time: int = 0
@@ -80,7 +84,7 @@ class _Pending:
     """A full chunk whose compression runs in the worker."""
 
     chunk: _Chunk
-    result: Future[tuple[bytes, int]]
+    result: Future[tuple[bytes | memoryview, int]]
 
 
 class ChunkedWriter:
@@ -100,7 +104,8 @@ class ChunkedWriter:
         self._chunk_size = chunk_size
         self._compression = compression
         self._max_pending = max(1, max_pending)
-        self._chunk = _Chunk()
+        self._free: list[bytearray] = []  # buffers of written chunks, filled again (see _new_chunk)
+        self._chunk = self._new_chunk()
         self._pending: deque[_Pending] = deque()
         self._pool: ThreadPoolExecutor | None = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mcap-chunk")
         self._schemas: list[Schema] = []
@@ -209,7 +214,7 @@ class ChunkedWriter:
     def _add_to_chunk(self, record: Schema | Channel) -> None:
         rb = RecordBuilder()
         record.write(rb)
-        self._chunk.data += rb.end()
+        self._append(rb.end())
         self._maybe_seal()
 
     # -- messages ----------------------------------------------------------------------------------
@@ -234,11 +239,17 @@ class ChunkedWriter:
         entries = chunk.index.get(channel_id)
         if entries is None:
             entries = chunk.index[channel_id] = []
-        buf = chunk.data
-        entries.append((log_time, len(buf)))
-        buf += _MESSAGE_HEAD.pack(Opcode.MESSAGE, _MESSAGE_FIXED + len(data), channel_id, sequence, log_time, publish_time)
-        buf += data
-        if len(buf) > self._chunk_size:
+        at = chunk.size
+        entries.append((log_time, at))
+        n = len(data)
+        end = at + _MESSAGE_HEAD.size + n
+        if end > len(chunk.buf):
+            self._grow(end)
+        buf = chunk.buf
+        _MESSAGE_HEAD.pack_into(buf, at, Opcode.MESSAGE, _MESSAGE_FIXED + n, channel_id, sequence, log_time, publish_time)
+        buf[end - n : end] = data
+        chunk.size = end
+        if end > self._chunk_size:
             self._seal()
 
     def add_attachment(self, create_time: int, log_time: int, name: str, media_type: str, data: bytes) -> None:
@@ -266,8 +277,27 @@ class ChunkedWriter:
         self._metadata_indexes.append(MetadataIndex(offset=offset, length=length, name=name))
 
     # -- chunks ------------------------------------------------------------------------------------
+    def _new_chunk(self) -> _Chunk:
+        """A chunk in a reused buffer: a fresh one for every chunk would be page-faulted in again each time,
+        which for image logs costs as much as copying the bytes."""
+        return _Chunk(self._free.pop() if self._free else bytearray(self._chunk_size + _SLACK))
+
+    def _grow(self, size: int) -> None:
+        chunk = self._chunk
+        buf = bytearray(max(size, 2 * len(chunk.buf)))
+        buf[: chunk.size] = memoryview(chunk.buf)[: chunk.size]
+        chunk.buf = buf
+
+    def _append(self, data: bytes) -> None:
+        chunk = self._chunk
+        end = chunk.size + len(data)
+        if end > len(chunk.buf):
+            self._grow(end)
+        chunk.buf[chunk.size : end] = data
+        chunk.size = end
+
     def _maybe_seal(self) -> None:
-        if len(self._chunk.data) > self._chunk_size:
+        if self._chunk.size > self._chunk_size:
             self._seal()
 
     def _seal(self) -> None:
@@ -278,8 +308,9 @@ class ChunkedWriter:
         if self._pool is None:
             raise RuntimeError("the MCAP writer is closed")
         self._write_pending(self._max_pending - 1)
-        self._pending.append(_Pending(chunk, self._pool.submit(_compress, chunk.data, self._compression)))
-        self._chunk = _Chunk()
+        data = memoryview(chunk.buf)[: chunk.size]
+        self._pending.append(_Pending(chunk, self._pool.submit(_compress, data, self._compression)))
+        self._chunk = self._new_chunk()
         self._chunks += 1
 
     def _write_pending(self, keep: int) -> None:
@@ -288,14 +319,17 @@ class ChunkedWriter:
             p = self._pending.popleft()
             compressed, crc = p.result.result()  # re-raises what failed in the worker
             self._write_chunk(p.chunk, compressed, crc)
+            del compressed  # (for no compression, a view of the buffer)
+            if len(p.chunk.buf) <= _KEEP_BUFFER_BYTES:
+                self._free.append(p.chunk.buf)
 
-    def _write_chunk(self, chunk: _Chunk, compressed: bytes, crc: int) -> None:
+    def _write_chunk(self, chunk: _Chunk, compressed: bytes | memoryview, crc: int) -> None:
         start = self._pos
         kind = self._compression.encode()
         body = _CHUNK_HEAD.size + 4 + len(kind) + 8 + len(compressed)
         self._out(
             struct.pack("<BQ", Opcode.CHUNK, body)
-            + _CHUNK_HEAD.pack(chunk.start_time, chunk.end_time, len(chunk.data), crc)
+            + _CHUNK_HEAD.pack(chunk.start_time, chunk.end_time, chunk.size, crc)
             + struct.pack("<I", len(kind))
             + kind
             + struct.pack("<Q", len(compressed))
@@ -303,12 +337,17 @@ class ChunkedWriter:
         self._out(compressed)
         chunk_length = self._pos - start
         index_start = self._pos
-        rb = RecordBuilder()
+        parts: list[bytes] = []
         offsets: dict[int, int] = {}
+        at = index_start
         for channel_id, entries in chunk.index.items():
-            offsets[channel_id] = index_start + rb.count
-            MessageIndex(channel_id=channel_id, records=entries).write(rb)
-        data = rb.end()
+            # a MessageIndex record: opcode, length, channel id, the entries' byte length, (log time, offset)...
+            n = 16 * len(entries)
+            offsets[channel_id] = at
+            flat = [v for entry in entries for v in entry]
+            parts.append(struct.pack(f"<BQHI{2 * len(entries)}Q", Opcode.MESSAGE_INDEX, 6 + n, channel_id, n, *flat))
+            at += 15 + n
+        data = b"".join(parts)
         self._out(data)
         self._chunk_indexes.append(
             ChunkIndex(
@@ -320,6 +359,6 @@ class ChunkedWriter:
                 message_index_length=len(data),
                 compression=self._compression,
                 compressed_size=len(compressed),
-                uncompressed_size=len(chunk.data),
+                uncompressed_size=chunk.size,
             )
         )

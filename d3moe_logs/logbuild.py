@@ -20,7 +20,7 @@ from d3moe_logs.contract import EGO_FRAME, WORLD_FRAME, Schema, Topic
 from d3moe_logs.geometry import matrix_to_quat_wxyz
 from d3moe_logs.maps import MapData
 from d3moe_logs.records import Agents, EgoState, StylePool
-from d3moe_logs.writer import LogWriter
+from d3moe_logs.writer import LogWriter, MessageSink
 
 
 @dataclass(frozen=True, eq=False)
@@ -97,7 +97,35 @@ def calibration_bytes(log_time_ns: int, cam: CameraFrame) -> bytes:
     return fx.CameraCalibration(timestamp=fx.timestamp(log_time_ns)).SerializeToString() + fields
 
 
-def image_size(data: bytes) -> tuple[int, int]:
+def _varint(n: int) -> bytes:
+    out = bytearray()
+    while n > 0x7F:
+        out.append((n & 0x7F) | 0x80)
+        n >>= 7
+    out.append(n)
+    return bytes(out)
+
+
+@functools.lru_cache(maxsize=256)
+def _image_tail(frame_id: str, fmt: str) -> bytes:
+    return fx.CompressedImage(frame_id=frame_id, format=fmt).SerializeToString()
+
+
+def compressed_image_bytes(log_time_ns: int, frame_id: str, data: bytes | memoryview, fmt: str = "jpeg") -> bytes:
+    """The serialized ``foxglove.CompressedImage``, made without copying the image into a message first.
+
+    The fields are written in number order (timestamp 1, data 2, format 3, frame_id 4; proto3 leaves empty
+    ones out), so the timestamp's part, the data field (tag 0x12, a varint length, the bytes) and the cached
+    format and frame id joined are the message's own serialization (``test_compressed_image_bytes_equal_the_message``).
+    """
+    head = fx.CompressedImage(timestamp=fx.timestamp(log_time_ns)).SerializeToString()
+    tail = _image_tail(frame_id, fmt)
+    if not len(data):
+        return head + tail
+    return b"".join((head, b"\x12", _varint(len(data)), data, tail))
+
+
+def image_size(data: bytes | memoryview) -> tuple[int, int]:
     """(width, height) read from a JPEG's SOF marker or a PNG's IHDR, without decoding; (0, 0) if unknown."""
     if data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) >= 24:
         w, h = struct.unpack(">II", data[16:24])
@@ -128,7 +156,7 @@ def write_map(w: LogWriter, m: MapData, log_time_ns: int, *, world_frame: str = 
 
 
 def write_frame(
-    w: LogWriter,
+    w: MessageSink,
     frame: ContractFrame,
     *,
     style_pool: StylePool | None = None,
@@ -149,9 +177,8 @@ def write_frame(
         cid = w.proto_channel(Topic.camera_calibration(cam.name), fx.CameraCalibration)
         w.write(cid, calibration_bytes(t, cam), log_time_ns=t)
         if cam.data is not None:
-            w.write_proto(
-                Topic.camera_image(cam.name), fx.compressed_image(t, cam.name, cam.data, cam.image_format), log_time_ns=t
-            )
+            cid = w.proto_channel(Topic.camera_image(cam.name), fx.CompressedImage)
+            w.write(cid, compressed_image_bytes(t, cam.name, cam.data, cam.image_format), log_time_ns=t)
             images += 1
     if frame.agents is not None:
         w.write_json(Topic.AGENTS, Schema.AGENTS, frame.agents, log_time_ns=t)

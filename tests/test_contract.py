@@ -258,6 +258,19 @@ def test_calibration_bytes_equal_the_message() -> None:
         assert fx.timestamp_ns(back.timestamp) == t and list(back.K) == k.reshape(-1).tolist()
 
 
+@pytest.mark.parametrize("frame_id", ["", "CAM_F0"])
+@pytest.mark.parametrize("fmt", ["", "jpeg", "png"])
+def test_compressed_image_bytes_equal_the_message(frame_id: str, fmt: str) -> None:
+    from d3moe_logs import foxglove as fx
+    from d3moe_logs.logbuild import compressed_image_bytes
+
+    for t in (0, 5, 1_700_000_000_123_456_789):
+        for data in (b"", b"\xff\xd8x", bytes(range(256)) * 70, b"z" * 2_000_000):  # 1-, 2- and 3-byte lengths
+            want = fx.compressed_image(t, frame_id, data, fmt).SerializeToString()
+            assert compressed_image_bytes(t, frame_id, data, fmt) == want
+            assert compressed_image_bytes(t, frame_id, memoryview(b"--" + data)[2:], fmt) == want
+
+
 def test_encode_refuses_nan_hidden_among_nones() -> None:
     """orjson would write NaN as null; the encoder must still refuse it, and keep a real None."""
     from d3moe_logs.records import encode

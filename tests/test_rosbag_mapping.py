@@ -20,7 +20,7 @@ from d3moe_converters.rosbag.detect import (  # noqa: E402
     namespace,
 )
 from d3moe_converters.rosbag.poses import PoseTrack, TfTree  # noqa: E402
-from d3moe_converters.rosbag.rostypes import ros1_schema_name  # noqa: E402
+from d3moe_converters.rosbag.rostypes import STANDARD_MD5, ros1_schema_name  # noqa: E402
 from d3moe_logs.errors import ConfigError, SourceError  # noqa: E402
 from d3moe_logs.geometry import quat_wxyz_yaw, yaw_to_quat_wxyz  # noqa: E402
 
@@ -127,6 +127,71 @@ def test_compressed_image_read_raw_matches_rosbags(frame_id: str, fmt: str) -> N
             assert m.compressed_image_from_raw(raw, version) == m.compressed_image(getattr(store, ser.replace("serialize", "deserialize"))(raw, CIMG))
             with pytest.raises(SourceError):
                 m.compressed_image_from_raw(raw[:-1] if payload else raw[: len(raw) - 5], version)
+
+
+def _stores() -> list[tuple[object, str, str, int]]:
+    """(typestore with tf2_msgs, serializer, deserializer, ROS version) for ROS1 and ROS2."""
+    from d3moe_converters.rosbag.synth import typestore
+
+    return [(typestore(False), "serialize_ros1", "deserialize_ros1", 1), (typestore(True), "serialize_cdr", "deserialize_cdr", 2)]
+
+
+def test_standard_md5sums_are_rosbags_own() -> None:
+    from rosbags.typesys import get_types_from_msg
+
+    store = _stores()[0][0]
+    store.register(get_types_from_msg("geometry_msgs/TransformStamped[] transforms\n", "tf/msg/tfMessage"))  # type: ignore[attr-defined]
+    for msgtype, md5 in STANDARD_MD5.items():
+        assert store.generate_msgdef(msgtype, ros_version=1)[1] == md5, msgtype  # type: ignore[attr-defined]
+
+
+def _header(t: dict, version: int, frame: str, sec: int = 1_700_000_000, nsec: int = 5) -> object:
+    stamp = t["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec)
+    if version == 1:
+        return t["std_msgs/msg/Header"](seq=3, stamp=stamp, frame_id=frame)
+    return t["std_msgs/msg/Header"](stamp=stamp, frame_id=frame)
+
+
+@pytest.mark.parametrize("frame", ["", "m", "map", "/odom", "world_frame"])  # every alignment of what follows
+@pytest.mark.parametrize("child", ["", "b", "base", "base_link"])
+def test_odometry_and_tf_read_raw_match_rosbags(frame: str, child: str) -> None:
+    rng = np.random.default_rng(len(frame) * 7 + len(child))
+    for store, ser, deser, version in _stores():
+        t = store.types  # type: ignore[attr-defined]
+        g = "geometry_msgs/msg/"
+
+        def vec(a: np.ndarray, t: dict = t) -> object:
+            return t["geometry_msgs/msg/Vector3"](x=a[0], y=a[1], z=a[2])
+
+        pose = t[g + "Pose"](position=t[g + "Point"](x=1.5, y=-2.25, z=0.125),
+                             orientation=t[g + "Quaternion"](x=0.1, y=0.2, z=0.3, w=0.9))  # fmt: skip
+        odom = t[ODOM](
+            header=_header(t, version, frame),
+            child_frame_id=child,
+            pose=t[g + "PoseWithCovariance"](pose=pose, covariance=rng.normal(size=36)),
+            twist=t[g + "TwistWithCovariance"](twist=t[g + "Twist"](linear=vec(rng.normal(size=3)), angular=vec(rng.normal(size=3))),
+                                               covariance=rng.normal(size=36)),  # fmt: skip
+        )
+        raw = bytes(getattr(store, ser)(odom, ODOM))
+        assert m.odometry_sample_from_raw(raw, version) == m.odometry_sample(getattr(store, deser)(raw, ODOM))
+        for broken in (raw[:-8], raw + bytes(8)):
+            with pytest.raises(SourceError):
+                m.odometry_sample_from_raw(broken, version)
+        tfs = [
+            t[g + "TransformStamped"](
+                header=_header(t, version, frame + "x" * k, nsec=k),
+                child_frame_id=child + "y" * (2 * k),
+                transform=t[g + "Transform"](translation=vec(rng.normal(size=3)), rotation=t[g + "Quaternion"](*rng.normal(size=4))),
+            )
+            for k in range(4)
+        ]
+        for n in (0, 1, 4):
+            msg = t["tf2_msgs/msg/TFMessage"](transforms=tfs[:n])
+            raw = bytes(getattr(store, ser)(msg, "tf2_msgs/msg/TFMessage"))
+            assert m.tf_samples_from_raw(raw, version) == m.tf_samples(getattr(store, deser)(raw, "tf2_msgs/msg/TFMessage"))
+            if n:
+                with pytest.raises(SourceError):
+                    m.tf_samples_from_raw(raw[:-8], version)
 
 
 def _straight_then_turn(turn: float) -> PoseTrack:

@@ -128,6 +128,101 @@ def tf_samples(msg: Any) -> list[TfSample]:
     ]
 
 
+# The serialized layouts below are those of the standard definitions: nav_msgs/Odometry (Header, string
+# child_frame_id, PoseWithCovariance = 7 + 36 float64, TwistWithCovariance = 6 + 36 float64) and
+# tf2_msgs/TFMessage (TransformStamped[]: Header, string child_frame_id, 3 + 4 float64). The converter reads
+# them raw only for connections of those exact types (ROS1: the md5sum of the standard definition); any
+# other connection, or a message whose length disagrees with the layout, goes through rosbags.
+# pose (position, orientation), its covariance skipped, the twist (linear, angular); by byte order
+_ODOM_FLOATS = {e: struct.Struct(e + "7d288x6d") for e in "<>"}
+_ODOM_BODY = (7 + 36 + 6 + 36) * 8
+_TRANSFORM = {e: struct.Struct(e + "7d") for e in "<>"}  # translation, rotation (x, y, z, w)
+
+
+def _align(pos: int, n: int) -> int:
+    """CDR alignment: ``pos`` rounded up to a multiple of ``n`` counted from the payload (byte 4)."""
+    return 4 + -(-(pos - 4) // n) * n
+
+
+def _string(raw: bytes | memoryview, pos: int, ros_version: int, endian: str) -> tuple[str, int]:
+    """(text, position after it) of a serialized ``string`` at ``pos`` (CDR: aligned, NUL-terminated)."""
+    if ros_version == 1:
+        (n,) = struct.unpack_from("<I", raw, pos)
+        end = pos + 4 + n
+        text = bytes(raw[pos + 4 : end])
+    else:
+        pos = _align(pos, 4)
+        (n,) = struct.unpack_from(endian + "I", raw, pos)
+        end = pos + 4 + n
+        text = bytes(raw[pos + 4 : max(pos + 4, end - 1)])
+    if end > len(raw):
+        raise struct.error("string runs past the message")
+    return text.decode("utf-8", "replace"), end
+
+
+def odometry_sample_from_raw(raw: bytes | memoryview, ros_version: int) -> OdomSample:
+    """:func:`odometry_sample` of a serialized standard ``nav_msgs/Odometry``, read without decoding it."""
+    try:
+        stamp, frame, pos = split_header(raw, ros_version)
+        endian = "<" if ros_version == 1 or raw[1] == 1 else ">"
+        child, pos = _string(raw, pos, ros_version, endian)
+        if ros_version != 1:
+            pos = _align(pos, 8)
+        end = pos + _ODOM_BODY
+        if end != len(raw) and not (ros_version != 1 and end < len(raw) < end + 8):
+            raise struct.error(f"{len(raw)} bytes where the layout ends at {end}")
+        v = _ODOM_FLOATS[endian].unpack_from(raw, pos)
+    except (struct.error, IndexError) as exc:
+        raise SourceError(f"not a standard nav_msgs/Odometry ({exc})") from exc
+    return OdomSample(
+        stamp_ns=stamp,
+        world_frame=frame,
+        ego_frame=clean_frame(child),
+        translation_m=(v[0], v[1], v[2]),
+        rotation_wxyz=(v[6], v[3], v[4], v[5]),
+        linear_mps=(v[7], v[8], v[9]),
+        angular_radps=(v[10], v[11], v[12]),
+    )
+
+
+def tf_samples_from_raw(raw: bytes | memoryview, ros_version: int) -> list[TfSample]:
+    """:func:`tf_samples` of a serialized standard ``tf2_msgs/TFMessage``, read without decoding it."""
+    out = []
+    try:
+        endian = "<" if ros_version == 1 or raw[1] == 1 else ">"
+        pos = 0 if ros_version == 1 else 4
+        (count,) = struct.unpack_from(endian + "I", raw, pos)
+        pos += 4
+        for _ in range(count):
+            if ros_version == 1:
+                sec, nsec = struct.unpack_from("<II", raw, pos + 4)  # after the sequence number
+                pos += 12
+            else:
+                pos = _align(pos, 4)
+                sec, nsec = struct.unpack_from(endian + "iI", raw, pos)
+                pos += 8
+            parent, pos = _string(raw, pos, ros_version, endian)
+            child, pos = _string(raw, pos, ros_version, endian)
+            if ros_version != 1:
+                pos = _align(pos, 8)
+            v = _TRANSFORM[endian].unpack_from(raw, pos)
+            pos += _TRANSFORM[endian].size
+            out.append(
+                TfSample(
+                    stamp_ns=int(sec) * 1_000_000_000 + int(nsec),
+                    parent=clean_frame(parent),
+                    child=clean_frame(child),
+                    translation_m=(v[0], v[1], v[2]),
+                    rotation_wxyz=(v[6], v[3], v[4], v[5]),
+                )
+            )
+        if pos != len(raw) and not (ros_version != 1 and pos < len(raw) < pos + 8):
+            raise struct.error(f"{len(raw)} bytes where the layout ends at {pos}")
+    except (struct.error, IndexError) as exc:
+        raise SourceError(f"not a standard tf2_msgs/TFMessage ({exc})") from exc
+    return out
+
+
 # -- cameras --------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Intrinsics:
@@ -167,7 +262,7 @@ def camera_intrinsics(msg: Any) -> Intrinsics:
     )
 
 
-def image_format(data: bytes, declared: str = "") -> str:
+def image_format(data: bytes | memoryview, declared: str = "") -> str:
     """Foxglove's ``format`` of compressed image bytes: from the magic bytes, else the ROS ``format`` field."""
     if data[:2] == b"\xff\xd8":
         return "jpeg"
@@ -182,7 +277,7 @@ def image_format(data: bytes, declared: str = "") -> str:
     return low or "jpeg"
 
 
-def compressed_image_from_raw(raw: bytes | memoryview, ros_version: int) -> tuple[bytes, str]:
+def compressed_image_from_raw(raw: bytes | memoryview, ros_version: int) -> tuple[memoryview, str]:
     """:func:`compressed_image` of a serialized ``sensor_msgs/CompressedImage``, read without decoding it.
 
     After the header come ``string format`` and ``uint8[] data``. ROS1: each a ``uint32`` length, then the
@@ -209,7 +304,7 @@ def compressed_image_from_raw(raw: bytes | memoryview, ros_version: int) -> tupl
         raise SourceError(f"CompressedImage too short ({len(raw)} bytes)") from exc
     if pos + size > len(raw):
         raise SourceError(f"CompressedImage data runs past the message ({len(raw)} bytes)")
-    data = bytes(raw[pos : pos + size])
+    data = memoryview(raw)[pos : pos + size]  # not copied: the caller writes it once, joined into a message
     return data, image_format(data, fmt.decode("utf-8", "replace"))
 
 

@@ -18,6 +18,14 @@ DETECTION_3D_ARRAY: Final = "vision_msgs/msg/Detection3DArray"
 OBJECT_ARRAY: Final = "derived_object_msgs/msg/ObjectArray"
 DETECTION_TYPES: Final = frozenset({DETECTION_3D_ARRAY, OBJECT_ARRAY})
 
+# ROS1 md5sums of the standard definitions of the types the converter reads raw (odometry and tf; the values
+# rosbags computes from the Noetic definitions, checked by test_standard_md5sums_are_rosbags_own).
+STANDARD_MD5: Final = {
+    ODOMETRY: "cd5e73d190d741a2f92e81eda573aca7",
+    "tf2_msgs/msg/TFMessage": "94810edda583a504dfda3829e70d7eec",
+    "tf/msg/tfMessage": "94810edda583a504dfda3829e70d7eec",
+}
+
 # The MCAP schema and message encodings of pass-through channels (MCAP well-known encodings).
 ROS1_SCHEMA_ENCODING: Final = "ros1msg"
 ROS1_MESSAGE_ENCODING: Final = "ros1"

@@ -27,6 +27,7 @@ from d3moe_converters.rosbag.rostypes import (
     ROS2_IDL_SCHEMA_ENCODING,
     ROS2_MESSAGE_ENCODING,
     ROS2_MSG_SCHEMA_ENCODING,
+    STANDARD_MD5,
     ros1_schema_name,
 )
 from d3moe_logs.errors import SourceError
@@ -94,10 +95,17 @@ class RosbagSource:
         self._default_typestore: Any = None
 
     # -- lifecycle -------------------------------------------------------------------------------
-    def __enter__(self) -> RosbagSource:
-        from rosbags.typesys import Stores, get_typestore
+    @property
+    def default_typestore(self) -> Any:
+        """rosbags' Noetic (ROS1) or latest ROS2 typestore, for bags without definitions; loaded when first
+        needed (it takes ~0.1 s, and most bags carry their own definitions)."""
+        if self._default_typestore is None:
+            from rosbags.typesys import Stores, get_typestore
 
-        self._default_typestore = get_typestore(Stores.ROS1_NOETIC if self.ros_version == 1 else Stores.LATEST)
+            self._default_typestore = get_typestore(Stores.ROS1_NOETIC if self.ros_version == 1 else Stores.LATEST)
+        return self._default_typestore
+
+    def __enter__(self) -> RosbagSource:
         for p in self.paths:
             if p.is_file() and p.stat().st_size == 0:
                 raise SourceError(f"{p}: empty file (0 bytes), not a ROS bag")
@@ -114,11 +122,17 @@ class RosbagSource:
     read_storage_directly = False  # True when metadata.yaml disagreed with its storage files (see below)
 
     def _open(self, paths: Sequence[Path]) -> Any:
-        from rosbags.highlevel import AnyReader
+        from rosbags.highlevel import AnyReader, AnyReaderError
 
         try:
-            reader = AnyReader(list(paths), default_typestore=self._default_typestore)
-            reader.open()
+            reader = AnyReader(list(paths))
+            try:
+                reader.open()
+            except AnyReaderError as exc:
+                if "default_typestore" not in str(exc):
+                    raise
+                reader = AnyReader(list(paths), default_typestore=self.default_typestore)  # no definitions in the bag
+                reader.open()
         except Exception as exc:  # rosbags raises assorted errors on malformed input
             raise SourceError(f"{self.where}: cannot open as a ROS{self.ros_version} bag ({_reason(exc)})") from exc
         return reader
@@ -250,7 +264,7 @@ class RosbagSource:
         return PassthroughChannel(topic, msgtype, enc, text.encode(), ROS2_MESSAGE_ENCODING, meta, origin)
 
     def _fallback_definition(self, msgtype: str) -> tuple[str, str]:
-        for store in (self._r.typestore, self._default_typestore):
+        for store in (self._r.typestore, self.default_typestore):
             if store is not None and msgtype in store.fielddefs:
                 try:
                     text, _ = store.generate_msgdef(msgtype, ros_version=self.ros_version)
@@ -280,6 +294,14 @@ class RosbagSource:
             return self._r.deserialize(raw, msgtype)
         except Exception as exc:
             raise SourceError(f"{self.where}: cannot decode a {msgtype} message on {topic or '?'} ({_reason(exc)})") from exc
+
+    def has_standard_layout(self, conn: Any) -> bool:
+        """Whether ``conn`` carries its type as the standard definition serializes it, so that it can be
+        read raw (``mapping.odometry_sample_from_raw``, ``tf_samples_from_raw``): ROS1, the md5sum of the
+        standard definition; ROS2, the type name (these messages are alike in every ROS2 distribution)."""
+        if conn.msgtype not in STANDARD_MD5:
+            return False
+        return self.ros_version != 1 or conn.digest == STANDARD_MD5[conn.msgtype]
 
     # -- things beside the messages ---------------------------------------------------------------
     def side_files(self) -> list[tuple[str, bytes, str]]:

@@ -399,16 +399,80 @@ def test_degenerate_bags_fail_with_one_line(tmp_path: Path, name: str, words: st
     assert not out.exists()
 
 
-def test_writer_process_and_in_process_write_the_same_log(bags: dict[str, Path], tmp_path: Path) -> None:
-    a, b = tmp_path / "remote.mcap", tmp_path / "local.mcap"
-    convert_rosbag([bags["ros2_sqlite3"]], a, options=RosbagOptions(style_pool=False, writer_process=True))
-    convert_rosbag([bags["ros2_sqlite3"]], b, options=RosbagOptions(style_pool=False, writer_process=False))
+@pytest.mark.parametrize("style_pool", [False, True])
+def test_writer_process_and_in_process_write_the_same_log(bags: dict[str, Path], tmp_path: Path, style_pool: bool) -> None:
+    a, b = tmp_path / "forked.mcap", tmp_path / "local.mcap"
+    ra = convert_rosbag([bags["ros2_sqlite3"]], a, options=RosbagOptions(style_pool=style_pool, writer_process=True, workers=2))
+    rb = convert_rosbag([bags["ros2_sqlite3"]], b, options=RosbagOptions(style_pool=style_pool, writer_process=False, workers=2))
 
-    def content(path: Path) -> list[tuple[str, int, bytes]]:
+    def content(path: Path) -> tuple[list[tuple[str, int, bytes]], dict[str, dict[str, str]]]:
         with open(path, "rb") as f:
-            return [(ch.topic, m.log_time, bytes(m.data)) for _, ch, m in make_reader(f).iter_messages(log_time_order=False)]
+            reader = make_reader(f)
+            msgs = [(ch.topic, m.log_time, bytes(m.data)) for _, ch, m in reader.iter_messages(log_time_order=False)]
+            meta = {r.name: {k: v for k, v in r.metadata.items() if k != "seconds"} for r in reader.iter_metadata()}
+        return msgs, meta
 
     assert content(a) == content(b)
+    assert (ra.style_pools > 0) == style_pool and ra.style_pools == rb.style_pools and ra.notes == rb.notes
+    assert ra.agent_keyframes == rb.agent_keyframes == ra.keyframes > 0
+
+
+def test_an_error_in_the_writing_child_reaches_the_caller(bags: dict[str, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The copy runs in a forked child (it inherits this patch): its error is raised here, as its own class."""
+    from d3moe_converters.rosbag import convert as conv
+    from d3moe_logs.errors import SourceError
+
+    def broken(*args: Any) -> int:
+        raise SourceError("disk said no")
+
+    monkeypatch.setattr(conv, "_write_images", broken)
+    out = tmp_path / "broken.mcap"
+    with pytest.raises(SourceError, match="disk said no"):
+        convert_rosbag([bags["ros1"]], out, options=RosbagOptions(style_pool=False, writer_process=True))
+    assert not out.exists() and not list(tmp_path.glob(".*partial"))
+
+
+def _strip_definitions(bag: Path, out: Path, *, drop_topic: str | None) -> Path:
+    """A copy of a ROS2 sqlite3 bag without message definitions (as older rosbag2 wrote), less one topic."""
+    import shutil
+    import sqlite3
+
+    shutil.copytree(bag, out)
+    db = sqlite3.connect(next(out.glob("*.db3")))
+    db.execute("DELETE FROM message_definitions")
+    if drop_topic:
+        (tid,) = db.execute("SELECT id FROM topics WHERE name = ?", (drop_topic,)).fetchone()
+        db.execute("DELETE FROM messages WHERE topic_id = ?", (tid,))
+        db.execute("DELETE FROM topics WHERE id = ?", (tid,))
+    db.commit()
+    db.close()
+    meta = out / "metadata.yaml"  # keep the yaml's topic list and counts in step with the storage
+    if drop_topic:
+        from ruamel.yaml import YAML  # rosbags' own YAML library
+
+        yaml = YAML(typ="safe")
+        doc = yaml.load(meta.read_text())
+        info = doc["rosbag2_bagfile_information"]
+        kept = [t for t in info["topics_with_message_count"] if t["topic_metadata"]["name"] != drop_topic]
+        info["message_count"] = sum(t["message_count"] for t in kept)
+        info["topics_with_message_count"] = kept
+        with meta.open("w") as f:
+            yaml.dump(doc, f)
+    return out
+
+
+def test_bag_without_definitions_uses_the_typestore_or_fails_in_one_line(bags: dict[str, Path], tmp_path: Path) -> None:
+    plain = _strip_definitions(bags["ros2_sqlite3"], tmp_path / "nodefs", drop_topic="/detections")
+    rep = convert_rosbag([plain], tmp_path / "nodefs.mcap", options=RosbagOptions(style_pool=False))
+    assert rep.keyframes == FRAMES and rep.images == FRAMES * len(CAMS)
+    assert any("/odom" in n and "typestore" in n for n in rep.notes)
+    # vision_msgs is in no typestore: decoding the detections fails, in the parent while the child copies
+    custom = _strip_definitions(bags["ros2_sqlite3"], tmp_path / "nodefs_det", drop_topic=None)
+    out = tmp_path / "out" / "nodefs_det.mcap"
+    res = CliRunner().invoke(cli, ["convert", "rosbag", str(custom), "-o", str(out), "--no-style-pool"])
+    assert res.exit_code == 1 and "Traceback" not in res.output
+    assert len(res.output.strip().splitlines()) == 1 and "Detection3DArray" in res.output
+    assert not out.exists() and not list(out.parent.glob(".*partial"))
 
 
 def test_style_pools_in_parallel_equal_one_call(tmp_path: Path) -> None:

@@ -1,11 +1,14 @@
 """ROS bag -> MCAP: the source, the pure mapping and an injected ``LogWriter`` put together, in two passes.
 
-Pass 1 reads what is small (odometry, tf, camera-info, detections, and only the *headers* of images) and
-derives every keyframe: its time, ego state, agents, calibration, camera mounts, which source image it
-shows, and the style pool. Pass 2 streams the whole recording once more and writes, in log-time order,
-every source message unchanged under its own topic (pass-through) with the ``/d3moe/*`` keyframes between
-them. Memory holds pass 1's small records and, in pass 2, only the messages of the few hundred
-milliseconds between a keyframe's time and the arrival of its last image.
+Pass 1 reads what is small (odometry and tf, read raw where their layout is the standard one; camera-info;
+detections, kept serialized; and only the *headers* of images) and plans every keyframe: its time, which
+source image each camera shows, its calibration. Each keyframe's state (ego state, agents, camera mounts)
+and style pool are derived from pass 1's records while pass 2 streams the whole recording once more and
+writes, in log-time order, every source message unchanged under its own topic (pass-through) with the
+``/d3moe/*`` keyframes between them. With ``writer_process`` (Linux) pass 2's copy runs in a forked child
+and the states, pools and keyframe messages in this process, beside it. Memory holds pass 1's small records
+and, in pass 2, only the messages of the few hundred milliseconds between a keyframe's time and the arrival
+of its last image.
 
 Time: keyframes, poses and calibration use the messages' header stamps when every source used has stamps
 that agree with the bag's log times within a second (the time the data describe); otherwise the bag's
@@ -15,12 +18,14 @@ log times (recorded in the ``d3moe`` metadata as ``time_base``). A keyframe's ``
 from __future__ import annotations
 
 import bisect
+import functools
 import json
 import logging
+import multiprocessing as mp
 import time
 from collections import Counter, deque
-from collections.abc import Callable, Sequence
-from contextlib import ExitStack
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -37,9 +42,10 @@ from d3moe_converters.rosbag.detect import (
     choose_tf_frames,
 )
 from d3moe_converters.rosbag.poses import PoseTrack, TfTree
-from d3moe_converters.rosbag.remote_writer import RemoteLogWriter, remote_available
+from d3moe_converters.rosbag.recording import RecordingSink, Replayer, fork_available
 from d3moe_converters.rosbag.rostypes import (
     COMPRESSED_IMAGE,
+    ODOMETRY,
     TF_TYPES,
     clean_frame,
     is_static_tf_topic,
@@ -47,13 +53,19 @@ from d3moe_converters.rosbag.rostypes import (
 from d3moe_converters.rosbag.source import RosbagSource
 from d3moe_logs import foxglove as fx
 from d3moe_logs.contract import CONVERT_REPORT_METADATA_NAME, KEYFRAME_HZ, Source, Topic
-from d3moe_logs.errors import ConfigError, SourceError
+from d3moe_logs.errors import ConfigError, D3moeError, SourceError
 from d3moe_logs.geometry import se3_inverse
-from d3moe_logs.logbuild import ContractFrame, cached_transform, image_size, write_frame
+from d3moe_logs.logbuild import (
+    ContractFrame,
+    cached_transform,
+    compressed_image_bytes,
+    image_size,
+    write_frame,
+)
 from d3moe_logs.metadata import LogMetadata
 from d3moe_logs.records import Agents, EgoState, StylePool
 from d3moe_logs.style_workers import StylePoolWorkers, default_workers
-from d3moe_logs.writer import LogWriter
+from d3moe_logs.writer import LogWriter, MessageSink
 
 log = logging.getLogger(__name__)
 
@@ -85,8 +97,9 @@ class RosbagOptions:
       >= 1e9; None = the whole recording.
     - ``jpeg_quality``: for raw images, encoded once (1..100).
     - ``compression``: MCAP chunk compression, zstd | lz4 | none.
-    - ``writer_process``: write the MCAP in a forked child process (Linux), so reading and writing use
-      two cores; False (or another platform) writes in this process. The file is the same either way.
+    - ``writer_process``: copy the bag into the MCAP in a forked child process (Linux) while this one makes
+      the keyframes' messages, so the two use two cores; False (or another platform) does both here. The
+      file is the same either way.
     - ``workers``: processes for the style pool (0 = one per CPU, at most 8; 1 = in this process).
     """
 
@@ -176,19 +189,41 @@ class _Collected:
     tf: list[tuple[int, m.TfSample, bool]] = field(default_factory=list)  # (log time, sample, static)
     images: dict[str, list[tuple[int, int, int, str]]] = field(default_factory=dict)  # (log, stamp, dup, frame)
     infos: dict[str, list[tuple[int, int, m.Intrinsics]]] = field(default_factory=dict)  # (log, stamp, info)
-    detections: list[tuple[int, m.Detections]] = field(default_factory=list)
+    # (log time, header stamp, type, serialized message): decoded only where a keyframe uses it
+    detections: list[tuple[int, int, str, bytes]] = field(default_factory=list)
 
 
 @dataclass(eq=False)
 class KeyframePlan:
+    """A keyframe as pass 2 needs it: its time, which source image each camera shows, the calibrations."""
+
     t_ns: int
-    ego: EgoState
-    agents: Agents | None
     images: dict[str, ImageRef]  # camera name -> source image
     calibrations: dict[str, m.Intrinsics | None]
-    ego_from_camera: dict[str, np.ndarray]
-    data: dict[str, tuple[bytes, str, int, int]] = field(default_factory=dict)  # cam -> bytes, fmt, w, h
+    frames: dict[str, str]  # camera name -> the frame id in its image's header
+    data: dict[str, tuple[bytes | memoryview, str, int, int]] = field(default_factory=dict)  # cam -> bytes, fmt, w, h
     waiting: int = 0
+
+
+@dataclass(frozen=True, eq=False)
+class KeyframeState:
+    """A keyframe's own content: ego state, agents (None: the bag has no detections) and camera mounts."""
+
+    ego: EgoState
+    agents: Agents | None
+    ego_from_camera: dict[str, np.ndarray]
+
+
+@dataclass(eq=False)
+class _StateInputs:
+    """What pass 1 keeps to derive the keyframe states (:func:`keyframe_states`)."""
+
+    track: PoseTrack
+    twist: m.TwistTrack | None
+    tree: TfTree
+    period_ns: int
+    agents_topic: str | None
+    detections: list[tuple[int, str, bytes]]  # (time on the time base, type, serialized), sorted by time
 
 
 @dataclass
@@ -201,6 +236,7 @@ class Plan:
     window: tuple[int | None, int | None]
     metadata: LogMetadata
     style_pool: bool = False  # compute the style pool (2 Hz keyframes and asked for)
+    inputs: _StateInputs | None = field(default=None, repr=False)  # None: no ego track, so no keyframes
 
 
 def _window(opts: RosbagOptions, start_ns: int) -> tuple[int | None, int | None]:
@@ -245,6 +281,20 @@ def _collect(
     last_dup: dict[str, tuple[int, int]] = {}
     last_info: dict[str, tuple[str, bytes]] = {}
 
+    # odometry and tf, the most frequent small messages, are read raw where their layout is the standard one
+    raw_ok = {id(c): src.has_standard_layout(c) for c in src.connections if c.topic in wanted}
+
+    def _read_raw(conn: Any, raw: bytes) -> Any:
+        """The OdomSample, or the TfSamples, of one message; through rosbags where raw reading cannot."""
+        odom = conn.msgtype == ODOMETRY
+        if raw_ok[id(conn)]:
+            try:
+                return m.odometry_sample_from_raw(raw, src.ros_version) if odom else m.tf_samples_from_raw(raw, src.ros_version)
+            except SourceError:
+                log.debug("%s: a message does not have the standard layout; decoded by rosbags", conn.topic)
+        msg = src.deserialize(raw, conn.msgtype, topic=conn.topic)
+        return m.odometry_sample(msg) if odom else m.tf_samples(msg)
+
     def handle(conn: Any, t: int, raw: bytes) -> None:
         kind = wanted[conn.topic]
         if kind == "image":
@@ -270,14 +320,19 @@ def _collect(
             intr = m.camera_intrinsics(src.deserialize(raw, conn.msgtype, topic=conn.topic))
             lst.append((t, stamp, intr))
             return
-        msg = src.deserialize(raw, conn.msgtype, topic=conn.topic)
-        if kind == "odom":
-            out.odom.append((t, m.odometry_sample(msg)))
-        elif kind in ("tf", "tf_static"):
-            for s in m.tf_samples(msg):
-                out.tf.append((t, s, kind == "tf_static"))
-        elif kind == "detections":
-            out.detections.append((t, m.detections(msg, conn.msgtype)))
+        if kind == "odom" or kind in ("tf", "tf_static"):
+            samples = _read_raw(conn, raw)
+            if kind == "odom":
+                out.odom.append((t, samples))
+            else:
+                out.tf.extend((t, s, kind == "tf_static") for s in samples)
+            return
+        if kind == "detections":
+            try:
+                stamp = m.header_from_raw(raw, src.ros_version)[0]
+            except SourceError:  # let the full decoder say what is wrong with it
+                stamp = m.detections(src.deserialize(raw, conn.msgtype, topic=conn.topic), conn.msgtype).stamp_ns
+            out.detections.append((t, stamp, conn.msgtype, bytes(raw)))
 
     for conns, first_ns, stop_ns in ((static_conns, None, None), (other_conns, lo_m, hi_m)):
         for conn, t, raw in src.messages(conns, start_ns=first_ns, stop_ns=stop_ns):
@@ -402,6 +457,7 @@ def plan_conversion(src: RosbagSource, opts: RosbagOptions, report: RosbagReport
         cam_rows[c.name] = rows
         cam_times[c.name] = [r[1] if use_header else r[0] for r in rows]
     keyframes: list[KeyframePlan] = []
+    inputs: _StateInputs | None = None
     if track is not None:
         if cameras:
             ref = cameras[0].name
@@ -425,19 +481,13 @@ def plan_conversion(src: RosbagSource, opts: RosbagOptions, report: RosbagReport
         report.keyframes_without_pose = len(kts) - len(covered)
         if report.keyframes_without_pose:
             report.notes.append(f"{report.keyframes_without_pose} keyframe(s) outside the ego track's time span dropped")
-        det_times = [(d.stamp_ns if use_header else t) for t, d in col.detections]
-        det_order = sorted(range(len(det_times)), key=lambda i: det_times[i])
-        det_sorted_t = [det_times[i] for i in det_order]
         info_rows = {
             c.name: sorted(
                 ((stamp if use_header else log_t), intr) for log_t, stamp, intr in col.infos.get(c.info_topic or "", [])
             )
             for c in cameras
         }
-        unconnected_agents: set[str] = set()
-        unmounted: set[str] = set()
         for kt in covered:
-            ego = m.ego_state_at(track, kt, log_name=src.log_name, twist=twist)
             images: dict[str, ImageRef] = {}
             frames: dict[str, str] = {}
             for c in cameras:
@@ -448,32 +498,9 @@ def plan_conversion(src: RosbagSource, opts: RosbagOptions, report: RosbagReport
                 images[c.name] = ImageRef(c.topic, log_t, dup)
                 frames[c.name] = frame
             calibs = {c.name: _calibration_at(info_rows[c.name], kt) for c in cameras}
-            mounts: dict[str, np.ndarray] = {}
-            for c in cameras:
-                cal = calibs[c.name]
-                frame = frames.get(c.name) or (cal.frame_id if cal is not None else "")
-                mount = tree.lookup(ego_frame, frame, kt) if frame else None
-                if mount is None:
-                    unmounted.add(c.name)
-                    mount = DEFAULT_EGO_FROM_OPTICAL
-                mounts[c.name] = mount
-            agents: Agents | None = None
-            if agents_topic is not None:
-                j = _nearest(det_sorted_t, kt, period // 2)
-                agents = Agents.empty(kt)
-                if j is not None:
-                    det = col.detections[det_order[j]][1]
-                    ego_from = _ego_from_frame(det.frame_id, kt, tree, track, world_frame, ego_frame)
-                    if ego_from is None:
-                        unconnected_agents.add(det.frame_id)
-                    else:
-                        agents = m.agents_in_ego(det, ego_from, kt)
-                        report.agent_keyframes += 1
-            keyframes.append(KeyframePlan(kt, ego, agents, images, calibs, mounts))
-        for name in sorted(unmounted):
-            report.notes.append(f"camera {name}: no tf from {ego_frame} to its frame; assumed at the ego origin looking forward")
-        for f in sorted(unconnected_agents):
-            report.notes.append(f"detections in frame {f!r} not connected to {ego_frame}; those keyframes have no agents")
+            keyframes.append(KeyframePlan(kt, images, calibs, frames))
+        dets = sorted((((stamp if use_header else t), typ, raw) for t, stamp, typ, raw in col.detections), key=lambda d: d[0])
+        inputs = _StateInputs(track, twist, tree, period, agents_topic, dets)
 
     # -- style pool: computed by worker processes while pass 2 writes (write_log)
     with_pools = bool(keyframes) and opts.style_pool
@@ -505,7 +532,54 @@ def plan_conversion(src: RosbagSource, opts: RosbagOptions, report: RosbagReport
             "driving_command": "derived: logged path 20 m ahead, lateral > 2 m left, < -2 m right (NAVSIM rule)",
         },
     )
-    return Plan(src.log_name, cameras, world_frame, ego_frame, keyframes, window, meta, with_pools)
+    return Plan(src.log_name, cameras, world_frame, ego_frame, keyframes, window, meta, with_pools, inputs)
+
+
+def keyframe_states(src: RosbagSource, plan: Plan, report: RosbagReport) -> Iterator[KeyframeState]:
+    """The rest of pass 1, one state per planned keyframe, in order: the ego state at its time, the agents of
+    the nearest detection message (decoded here, only those used) in the ego frame, and the camera mounts from
+    the tf tree. Its notes join ``report`` once the last state is made.
+
+    It reads nothing from the bag, so it runs beside pass 2's copy (``write_log``), a keyframe ahead of it."""
+    inp = plan.inputs
+    if inp is None:
+        return
+    det_times = [t for t, _, _ in inp.detections]
+    decoded: dict[int, m.Detections] = {}
+    unconnected_agents: set[str] = set()
+    unmounted: set[str] = set()
+    for kf in plan.keyframes:
+        kt = kf.t_ns
+        ego = m.ego_state_at(inp.track, kt, log_name=plan.log_name, twist=inp.twist)
+        mounts: dict[str, np.ndarray] = {}
+        for c in plan.cameras:
+            cal = kf.calibrations[c.name]
+            frame = kf.frames.get(c.name) or (cal.frame_id if cal is not None else "")
+            mount = inp.tree.lookup(plan.ego_frame, frame, kt) if frame else None
+            if mount is None:
+                unmounted.add(c.name)
+                mount = DEFAULT_EGO_FROM_OPTICAL
+            mounts[c.name] = mount
+        agents: Agents | None = None
+        if inp.agents_topic is not None:
+            j = _nearest(det_times, kt, inp.period_ns // 2)
+            agents = Agents.empty(kt)
+            if j is not None:
+                det = decoded.get(j)
+                if det is None:
+                    _, typ, raw = inp.detections[j]
+                    det = decoded[j] = m.detections(src.deserialize(raw, typ, topic=inp.agents_topic), typ)
+                ego_from = _ego_from_frame(det.frame_id, kt, inp.tree, inp.track, plan.world_frame, plan.ego_frame)
+                if ego_from is None:
+                    unconnected_agents.add(det.frame_id)
+                else:
+                    agents = m.agents_in_ego(det, ego_from, kt)
+                    report.agent_keyframes += 1
+        yield KeyframeState(ego, agents, mounts)
+    for name in sorted(unmounted):
+        report.notes.append(f"camera {name}: no tf from {plan.ego_frame} to its frame; assumed at the ego origin looking forward")
+    for f in sorted(unconnected_agents):
+        report.notes.append(f"detections in frame {f!r} not connected to {plan.ego_frame}; those keyframes have no agents")
 
 
 def _restamp(s: m.OdomSample, t: int) -> m.OdomSample:
@@ -564,25 +638,46 @@ def _calibration(t: int, name: str, cal: m.Intrinsics | None, width: int, height
     )
 
 
-def _write_keyframe(w: LogWriter, plan: Plan, kf: KeyframePlan, pool: StylePool | None) -> int:
-    t = kf.t_ns
-    mounts = tuple(cached_transform(plan.ego_frame, name, mat) for name, mat in kf.ego_from_camera.items())
-    frame = ContractFrame(t, kf.ego, kf.agents, cameras=(), extra_transforms=mounts)
+@functools.lru_cache(maxsize=256)
+def _calibration_fields(name: str, cal: m.Intrinsics | None, width: int, height: int) -> bytes:
+    msg = _calibration(0, name, cal, width, height)
+    msg.ClearField("timestamp")
+    return msg.SerializeToString()
+
+
+def _calibration_bytes(t: int, name: str, cal: m.Intrinsics | None, width: int, height: int) -> bytes:
+    """``_calibration(...).SerializeToString()``, all but the timestamp (field 1, written first) serialized once
+    per value, as ``logbuild.calibration_bytes`` does."""
+    return CameraCalibration(timestamp=fx.timestamp(t)).SerializeToString() + _calibration_fields(name, cal, width, height)
+
+
+def _write_state(w: MessageSink, plan: Plan, kf: KeyframePlan, state: KeyframeState, pool: StylePool | None) -> None:
+    """A keyframe's own messages: ego state, agents, tf (with the camera mounts), markers, style pool."""
+    mounts = tuple(cached_transform(plan.ego_frame, name, mat) for name, mat in state.ego_from_camera.items())
+    frame = ContractFrame(kf.t_ns, state.ego, state.agents, cameras=(), extra_transforms=mounts)
     write_frame(w, frame, style_pool=pool, world_frame=plan.world_frame, ego_frame=plan.ego_frame)
+
+
+def _write_images(w: MessageSink, plan: Plan, kf: KeyframePlan) -> int:
+    """A keyframe's calibrations and images (from the source images pass 2 read); returns the images written."""
+    t = kf.t_ns
     images = 0
     for c in plan.cameras:
         got = kf.data.get(c.name)
         width, height = (got[2], got[3]) if got else (0, 0)
-        w.write_proto(Topic.camera_calibration(c.name), _calibration(t, c.name, kf.calibrations.get(c.name), width, height), log_time_ns=t)
+        cid = w.proto_channel(Topic.camera_calibration(c.name), CameraCalibration)
+        w.write(cid, _calibration_bytes(t, c.name, kf.calibrations.get(c.name), width, height), log_time_ns=t)
         if got is not None:
-            w.write_proto(Topic.camera_image(c.name), fx.compressed_image(t, c.name, got[0], got[1]), log_time_ns=t)
+            cid = w.proto_channel(Topic.camera_image(c.name), fx.CompressedImage)
+            w.write(cid, compressed_image_bytes(t, c.name, got[0], got[1]), log_time_ns=t)
             images += 1
     return images
 
 
-def _image_bytes(src: RosbagSource, conn: Any, raw: bytes, quality: int) -> tuple[bytes, str, int, int, bool]:
+def _image_bytes(src: RosbagSource, conn: Any, raw: bytes, quality: int) -> tuple[bytes | memoryview, str, int, int, bool]:
     """(bytes, format, width, height, was_encoded) of one source image message."""
     if conn.msgtype == COMPRESSED_IMAGE:
+        data: bytes | memoryview
         try:
             data, fmt = m.compressed_image_from_raw(raw, src.ros_version)
         except SourceError:  # let the full decoder say what is wrong with it
@@ -592,6 +687,9 @@ def _image_bytes(src: RosbagSource, conn: Any, raw: bytes, quality: int) -> tupl
     msg = src.deserialize(raw, conn.msgtype, topic=conn.topic)
     img = m.raw_image_bgr(msg)
     return m.encode_jpeg(img, quality), "jpeg", int(msg.width), int(msg.height), True
+
+
+StateWriter = Callable[[int], bool]  # writes keyframe i's own messages; True when it had a style pool
 
 
 def write_log(
@@ -604,8 +702,159 @@ def write_log(
     *,
     t0: float | None = None,
 ) -> None:
-    """Pass 2: stream every message, write pass-through and keyframes interleaved in log-time order."""
+    """Pass 2: the keyframe states (:func:`keyframe_states`), their style pools, and the copy (:func:`_copy`).
+
+    With ``opts.writer_process`` (where ``fork`` exists) the copy runs in a forked child that reads the bag and
+    writes the file, while this process derives the states and pools and sends each keyframe's messages
+    (:mod:`~d3moe_converters.rosbag.recording`); otherwise all of it runs here. The file is the same.
+    """
     t0 = time.perf_counter() if t0 is None else t0
+    if opts.writer_process and fork_available():
+        _write_forked(src, plan, output, opts, report, progress, t0)
+        return
+    with LogWriter(output, metadata=plan.metadata, compression=opts.compression) as w:
+        states = list(keyframe_states(src, plan, report))
+        # started once the writer is open (no thread of its own runs yet); the pools of later keyframes are
+        # computed while the earlier ones are written
+        with _style_pools(plan, states, opts) as pools:
+
+            def write_state(i: int) -> bool:
+                pool = pools.get(i) if pools is not None else None
+                _write_state(w, plan, plan.keyframes[i], states[i], pool)
+                return pool is not None
+
+            _copy(src, plan, w, opts, report, progress, write_state)
+        _finish(w, report, t0)
+
+
+def _style_pools(plan: Plan, states: Sequence[KeyframeState], opts: RosbagOptions) -> AbstractContextManager[StylePoolWorkers | None]:
+    if not plan.style_pool:
+        return nullcontext(None)
+    return StylePoolWorkers([s.ego for s in states], [s.agents for s in states], workers=opts.workers or default_workers())
+
+
+def _finish(w: LogWriter, report: RosbagReport, t0: float) -> None:
+    report.seconds = round(time.perf_counter() - t0, 3)
+    w.add_metadata(CONVERT_REPORT_METADATA_NAME, report.to_record())
+
+
+class _Stopped(Exception):
+    """The parent asked the copying child to stop (it failed or was interrupted)."""
+
+
+_ERRORS: dict[str, type[D3moeError]] = {e.__name__: e for e in (SourceError, ConfigError, D3moeError)}
+
+
+def _write_forked(
+    src: RosbagSource, plan: Plan, output: Path, opts: RosbagOptions, report: RosbagReport, progress: Progress | None, t0: float
+) -> None:
+    """:func:`write_log` in two processes: a forked child copies the bag into the file (it uses ``src``, which
+    this process leaves alone until the child is done); this one makes the keyframes' own messages."""
+    ctx = mp.get_context("fork")
+    conn, child_end = ctx.Pipe()
+    proc = ctx.Process(target=_copy_in_child, args=(child_end, conn, src, plan, output, opts, report, progress, t0))
+    proc.start()
+    child_end.close()
+
+    def child_failed() -> D3moeError:
+        proc.join(10)
+        try:
+            if conn.poll(0):
+                reply = conn.recv()
+                if reply[0] == "ERR":
+                    return _ERRORS.get(reply[1], D3moeError)(reply[2])
+        except (OSError, EOFError):
+            pass
+        return D3moeError(f"{output}: writing failed (the writer process stopped, exit code {proc.exitcode})")
+
+    def send(msg: tuple[Any, ...]) -> None:
+        try:
+            conn.send(msg)
+        except OSError:
+            raise child_failed() from None
+
+    try:
+        mine = RosbagReport(bags=[])  # what the states add to the report: notes, agent keyframes
+        states: Iterable[KeyframeState] = keyframe_states(src, plan, mine)
+        if plan.style_pool:  # the pools need every state first; otherwise each is sent as soon as it is made
+            states = list(states)
+        rec = RecordingSink()
+        with _style_pools(plan, states if isinstance(states, list) else [], opts) as pools:
+            for i, (kf, state) in enumerate(zip(plan.keyframes, states, strict=True)):
+                pool = pools.get(i) if pools is not None else None
+                _write_state(rec, plan, kf, state, pool)
+                send(("K", rec.take(), pool is not None))
+        send(("END", mine.notes, mine.agent_keyframes))
+        try:
+            reply = conn.recv()
+        except (OSError, EOFError):
+            raise child_failed() from None
+        if reply[0] != "OK":
+            raise _ERRORS.get(reply[1], D3moeError)(reply[2])
+        proc.join()
+    except BaseException:
+        try:
+            conn.send(("STOP",))
+        except OSError:
+            pass
+        proc.join(10)
+        if proc.is_alive():
+            proc.terminate()
+            proc.join()
+        raise
+    finally:
+        conn.close()
+    for k, v in reply[1].items():
+        setattr(report, k, v)
+
+
+def _copy_in_child(
+    conn: Any, parent_end: Any, src: RosbagSource, plan: Plan, output: Path, opts: RosbagOptions,
+    report: RosbagReport, progress: Progress | None, t0: float,
+) -> None:  # fmt: skip
+    """The forked child of :func:`_write_forked`: copy and write, replaying each keyframe's messages as the
+    parent sends them; the report goes back to the parent, an error as ``("ERR", class name, message)``."""
+    parent_end.close()  # so that the parent's exit reads as end-of-file here
+    n_notes = len(report.notes)
+    try:
+        with LogWriter(output, metadata=plan.metadata, compression=opts.compression) as w:
+            replay = Replayer(w)
+
+            def write_state(i: int) -> bool:
+                msg = conn.recv()
+                if msg[0] != "K":
+                    raise _Stopped
+                replay.apply(msg[1])
+                return bool(msg[2])
+
+            _copy(src, plan, w, opts, report, progress, write_state)
+            msg = conn.recv()
+            if msg[0] != "END":
+                raise _Stopped
+            report.notes[n_notes:n_notes] = msg[1]  # where a single process puts them
+            report.agent_keyframes = msg[2]
+            _finish(w, report, t0)
+        conn.send(("OK", asdict(report)))
+    except (_Stopped, EOFError, KeyboardInterrupt):
+        pass  # the parent stops too and says why; the writer left no file
+    except BaseException as exc:
+        try:
+            conn.send(("ERR", type(exc).__name__, str(exc)))
+        except OSError:
+            pass
+
+
+def _copy(
+    src: RosbagSource,
+    plan: Plan,
+    w: LogWriter,
+    opts: RosbagOptions,
+    report: RosbagReport,
+    progress: Progress | None,
+    write_state: StateWriter,
+) -> None:
+    """Stream every message, writing the pass-through and the keyframes interleaved in log-time order; a
+    keyframe is written (``write_state``, then its calibrations and images) once its images have been read."""
     lo, hi = plan.window
     needed: dict[tuple[str, int, int], list[tuple[KeyframePlan, str]]] = {}
     for kf in plan.keyframes:
@@ -613,119 +862,99 @@ def write_log(
             needed.setdefault((ref.topic, ref.log_time_ns, ref.dup), []).append((kf, cam))
             kf.waiting += 1
     cam_topics = {c.topic for c in plan.cameras}
-    w: Any
-    if opts.writer_process and remote_available():
-        w = RemoteLogWriter(output, metadata=plan.metadata, compression=opts.compression)
-    else:
-        w = LogWriter(output, metadata=plan.metadata, compression=opts.compression)
-    with w, ExitStack() as stack:
-        # Started once the writer is open (a remote writer is forked first, and no thread of a local one runs
-        # yet); the pools of later keyframes are computed while the earlier ones are written.
-        pools: StylePoolWorkers | None = None
-        if plan.style_pool:
-            pools = stack.enter_context(
-                StylePoolWorkers(
-                    [kf.ego for kf in plan.keyframes],
-                    [kf.agents for kf in plan.keyframes],
-                    workers=opts.workers or default_workers(),
-                )
-            )
-        for name, data, media in src.side_files():
-            w.add_attachment(name, data, media_type=media, log_time_ns=src.start_ns)
-        metas, atts = src.mcap_records()
-        for name, rec in metas:
-            w.add_metadata(name, rec)
-        for a in atts:
-            w.add_attachment(a.name, a.data, media_type=a.media_type, log_time_ns=a.log_time, create_time_ns=a.create_time)
-        channel_of: dict[tuple[int, int], int] = {}
-        if opts.passthrough:
-            for pc, feeders in src.passthrough_channels():
-                sid = w.schema_id(pc.schema_name, pc.schema_encoding, pc.schema_data)
-                cid = w.channel_id(pc.topic, sid, pc.message_encoding, pc.metadata)
-                for c in feeders:
-                    channel_of[(id(c.owner), c.id)] = cid
-                if pc.definition_from == "typestore":
-                    report.notes.append(f"{pc.topic}: the bag has no definition of {pc.schema_name}; rosbags' typestore's used")
-                elif pc.definition_from == "none":
-                    report.notes.append(f"{pc.topic}: no definition of {pc.schema_name} anywhere; schema left empty")
-            report.passthrough_topics = len({pc.topic for pc, _ in src.passthrough_channels()})
-        held: deque[tuple[int, int, bytes]] = deque()
-        kfs = plan.keyframes
-        nxt = 0
+    for name, data, media in src.side_files():
+        w.add_attachment(name, data, media_type=media, log_time_ns=src.start_ns)
+    metas, atts = src.mcap_records()
+    for name, rec in metas:
+        w.add_metadata(name, rec)
+    for a in atts:
+        w.add_attachment(a.name, a.data, media_type=a.media_type, log_time_ns=a.log_time, create_time_ns=a.create_time)
+    channel_of: dict[tuple[int, int], int] = {}
+    if opts.passthrough:
+        for pc, feeders in src.passthrough_channels():
+            sid = w.schema_id(pc.schema_name, pc.schema_encoding, pc.schema_data)
+            cid = w.channel_id(pc.topic, sid, pc.message_encoding, pc.metadata)
+            for c in feeders:
+                channel_of[(id(c.owner), c.id)] = cid
+            if pc.definition_from == "typestore":
+                report.notes.append(f"{pc.topic}: the bag has no definition of {pc.schema_name}; rosbags' typestore's used")
+            elif pc.definition_from == "none":
+                report.notes.append(f"{pc.topic}: no definition of {pc.schema_name} anywhere; schema left empty")
+        report.passthrough_topics = len({pc.topic for pc, _ in src.passthrough_channels()})
+    held: deque[tuple[int, int, bytes]] = deque()
+    kfs = plan.keyframes
+    nxt = 0
 
-        def flush(upto: int | None) -> None:
-            while held and (upto is None or held[0][0] <= upto):
-                t, cid, raw = held.popleft()
-                w.write(cid, raw, log_time_ns=t)
-                report.passthrough_messages += 1
+    def flush(upto: int | None) -> None:
+        while held and (upto is None or held[0][0] <= upto):
+            t, cid, raw = held.popleft()
+            w.write(cid, raw, log_time_ns=t)
+            report.passthrough_messages += 1
 
-        def release(now: int | None) -> None:
-            nonlocal nxt
-            while nxt < len(kfs) and (now is None or (kfs[nxt].waiting <= 0 and kfs[nxt].t_ns <= now)):
-                kf = kfs[nxt]
-                flush(kf.t_ns)
-                pool = pools.get(nxt) if pools is not None else None
-                report.style_pools += pool is not None
-                report.images += _write_keyframe(w, plan, kf, pool)
-                report.keyframes += 1
-                kf.data.clear()
-                nxt += 1
-            flush(None if nxt >= len(kfs) else kfs[nxt].t_ns - 1)
+    def release(now: int | None) -> None:
+        nonlocal nxt
+        while nxt < len(kfs) and (now is None or (kfs[nxt].waiting <= 0 and kfs[nxt].t_ns <= now)):
+            kf = kfs[nxt]
+            flush(kf.t_ns)
+            report.style_pools += write_state(nxt)
+            report.images += _write_images(w, plan, kf)
+            report.keyframes += 1
+            kf.data.clear()
+            nxt += 1
+        flush(None if nxt >= len(kfs) else kfs[nxt].t_ns - 1)
 
-        conns: list[Any] | None = None
-        if opts.passthrough:
-            if lo is not None:  # latched static transforms from before the window are kept
-                static = [c for c in src.connections if c.msgtype in TF_TYPES and is_static_tf_topic(c.topic)]
-                for conn, t, raw in src.messages(static, stop_ns=lo):
-                    held.append((t, channel_of[(id(conn.owner), conn.id)], raw))
-                    report.messages_in += 1
-        else:
-            conns = [c for c in src.connections if c.topic in cam_topics]
-        total = (src.message_count if conns is None else sum(c.msgcount for c in conns))
-        last_dup: dict[str, tuple[int, int]] = {}
-        count = 0
-        stream = src.messages(conns, start_ns=lo, stop_ns=hi) if conns is None or conns else iter(())
-        for conn, t, raw in stream:
-            count += 1
-            report.messages_in += 1
-            report.bytes_in += len(raw)
-            if conn.topic in cam_topics:
-                prev_t, prev_dup = last_dup.get(conn.topic, (-1, -1))
-                dup = prev_dup + 1 if prev_t == t else 0
-                last_dup[conn.topic] = (t, dup)
-                key = (conn.topic, t, dup)
-                users = needed.get(key)
-                if users:
-                    got: tuple[bytes, str, int, int, bool] | None = None
-                    try:
-                        got = _image_bytes(src, conn, raw, opts.jpeg_quality)
-                        report.images_encoded += int(got[4])
-                    except SourceError as exc:
-                        report.notes.append(f"{conn.topic} at {t}: image skipped ({exc})")
-                    for kf, cam in users:
-                        kf.waiting -= 1
-                        if got is None:
-                            report.missing_images += 1
-                        else:
-                            kf.data[cam] = got[:4]
-            if opts.passthrough:
+    conns: list[Any] | None = None
+    if opts.passthrough:
+        if lo is not None:  # latched static transforms from before the window are kept
+            static = [c for c in src.connections if c.msgtype in TF_TYPES and is_static_tf_topic(c.topic)]
+            for conn, t, raw in src.messages(static, stop_ns=lo):
                 held.append((t, channel_of[(id(conn.owner), conn.id)], raw))
-            release(t)
-            if progress is not None and count % 256 == 0:
-                progress("write", 256, total)
-        for kf in kfs[nxt:]:
-            report.missing_images += kf.waiting
-            kf.waiting = 0
-        release(None)
-        flush(None)
-        if progress is not None:
-            progress("write", count % 256, total)
-        if opts.passthrough and lo is None and hi is None and report.messages_in != src.message_count:
-            report.notes.append(
-                f"the bag's index lists {src.message_count} messages but {report.messages_in} could be read"
-            )
-        report.seconds = round(time.perf_counter() - t0, 3)
-        w.add_metadata(CONVERT_REPORT_METADATA_NAME, report.to_record())
+                report.messages_in += 1
+    else:
+        conns = [c for c in src.connections if c.topic in cam_topics]
+    total = (src.message_count if conns is None else sum(c.msgcount for c in conns))
+    last_dup: dict[str, tuple[int, int]] = {}
+    count = 0
+    stream = src.messages(conns, start_ns=lo, stop_ns=hi) if conns is None or conns else iter(())
+    for conn, t, raw in stream:
+        count += 1
+        report.messages_in += 1
+        report.bytes_in += len(raw)
+        if conn.topic in cam_topics:
+            prev_t, prev_dup = last_dup.get(conn.topic, (-1, -1))
+            dup = prev_dup + 1 if prev_t == t else 0
+            last_dup[conn.topic] = (t, dup)
+            key = (conn.topic, t, dup)
+            users = needed.get(key)
+            if users:
+                got: tuple[bytes | memoryview, str, int, int, bool] | None = None
+                try:
+                    got = _image_bytes(src, conn, raw, opts.jpeg_quality)
+                    report.images_encoded += int(got[4])
+                except SourceError as exc:
+                    report.notes.append(f"{conn.topic} at {t}: image skipped ({exc})")
+                for kf, cam in users:
+                    kf.waiting -= 1
+                    if got is None:
+                        report.missing_images += 1
+                    else:
+                        kf.data[cam] = got[:4]
+        if opts.passthrough:
+            held.append((t, channel_of[(id(conn.owner), conn.id)], raw))
+        release(t)
+        if progress is not None and count % 256 == 0:
+            progress("write", 256, total)
+    for kf in kfs[nxt:]:
+        report.missing_images += kf.waiting
+        kf.waiting = 0
+    release(None)
+    flush(None)
+    if progress is not None:
+        progress("write", count % 256, total)
+    if opts.passthrough and lo is None and hi is None and report.messages_in != src.message_count:
+        report.notes.append(
+            f"the bag's index lists {src.message_count} messages but {report.messages_in} could be read"
+        )
 
 
 def convert_rosbag(

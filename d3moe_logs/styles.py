@@ -1,8 +1,10 @@
 """The style pool: aggressive, normal and conservative reference trajectories per keyframe (paper §III-A).
 
 For a keyframe with a full 4 s future, **normal** is the logged future. The other two are synthesised from it,
-several candidates each, all scored in one call of the scorer (:func:`d3moe_logs.scoring.score_trajectories`;
-for a log, the candidates of many keyframes together, with the same results):
+several candidates each, scored by the scorer (:func:`d3moe_logs.scoring.score_trajectories`; for a log, the
+candidates of many keyframes together, with the same results). The candidates that only matter in some cases
+(the fallbacks, cascade stages (ii) and (iii)) are driven and scored only where the others leave the choice
+open; a candidate's scores do not depend on the others', so what is kept is what scoring all would keep:
 
 - **aggressive** (rule ``speed_scale``): the logged speed profile scaled by 1.05-1.25, blended in over 1.5 or
   2.5 s (so the first steps continue the car's present motion), re-parametrised by arc length along the logged
@@ -38,8 +40,8 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
-from functools import lru_cache
+from dataclasses import dataclass, replace
+from functools import cached_property, lru_cache
 
 import numpy as np
 
@@ -276,18 +278,28 @@ class _Candidate:
 
 @dataclass(frozen=True, eq=False)
 class _Family:
-    """Candidates of one rule that share a path: what :meth:`_Scene.retime` needs, and what they are."""
+    """Candidates of one rule that share a path: what :func:`_retime` needs, and what they are. The path is
+    the scene's (:meth:`_Scene.path`), built when the family is first driven."""
 
     style: Style
     rule: str
     params: list[dict[str, float]]  # one per candidate
-    path: _Path
     targets: np.ndarray  # (C, len(_T_FINE)) wanted speeds
     headway_s: np.ndarray  # (C,) time gap to the lead agent
     stop_m: np.ndarray | None = None  # (C,) stop points (arc length), None: no stop point
     stop_decel_mps2: np.ndarray | None = None  # (C,) braking towards the stop point
+    centred: bool = False  # on the path moved onto the lane centerline (when the scene has a lane)
     stage: int = 0
     fallback: bool = False
+
+    def __len__(self) -> int:
+        return len(self.params)
+
+    @property
+    def first_round(self) -> bool:
+        """Scored for every keyframe (the regular aggressive candidates and the first conservative stage); the
+        others only where these leave the choice open (see :func:`_choose_all`)."""
+        return not self.fallback and self.stage <= 1
 
     def candidates(self, poses: np.ndarray) -> list[_Candidate]:
         return [
@@ -364,10 +376,6 @@ class _Scene:
             self._limits[key] = _PathLimits(limit, slope, lead, speed2)
         return self._limits[key]
 
-    def retime(self, families: Sequence[_Family]) -> list[np.ndarray]:
-        """(C, 8, 3) poses per family: :func:`_retime` for this keyframe alone."""
-        return _retime([(self, f) for f in families])
-
 
 def _retime(jobs: Sequence[tuple[_Scene, _Family]]) -> list[np.ndarray]:
     """(C, 8, 3) poses per (keyframe, family), driving the family's path at its target speeds within the limits.
@@ -401,7 +409,8 @@ def _retime(jobs: Sequence[tuple[_Scene, _Family]]) -> list[np.ndarray]:
 
     scenes = [jobs[k][0] for k in order]
     fams = [jobs[k][1] for k in order]
-    limits = [sc.limits(f.path) for sc, f in zip(scenes, fams)]
+    paths = [sc.path(centred=f.centred) for sc, f in zip(scenes, fams)]
+    limits = [sc.limits(path) for sc, path in zip(scenes, paths)]
     # the curve limits of every path, one after the other, and each row's place in them
     tables: dict[int, int] = {}
     flat_limit: list[np.ndarray] = []
@@ -493,12 +502,12 @@ def _retime(jobs: Sequence[tuple[_Scene, _Family]]) -> list[np.ndarray]:
             s_knots[:, knot_of[i]] = s
     # the poses at the knots, each path (most are shared by several families of a keyframe) sampled once
     rows_of_path: dict[int, list[int]] = {}
-    for k, f in enumerate(fams):
-        rows_of_path.setdefault(id(f.path), []).append(k)
+    for k, path in enumerate(paths):
+        rows_of_path.setdefault(id(path), []).append(k)
     poses = np.empty((c, len(_KNOT_IDX), 3))
     for ks in rows_of_path.values():
         rows = np.concatenate([np.arange(starts[k], ends[k]) for k in ks])
-        xy, heading = fams[ks[0]].path.at(s_knots[rows])
+        xy, heading = paths[ks[0]].at(s_knots[rows])
         poses[rows, :, :2] = xy
         poses[rows, :, 2] = heading
     poses[..., 2] = wrap_angle(poses[..., 2])
@@ -535,7 +544,6 @@ def _aggressive(scene: _Scene, scales: Sequence[float], blends: Sequence[float],
             }
             for a, b in combos
         ],
-        path,
         scene.speed_log_fine * _blends(combos),
         np.full(len(combos), AGGRESSIVE_HEADWAY_S),
         fallback=fallback,
@@ -548,7 +556,6 @@ def _gap_keep(scene: _Scene, scales: Sequence[float], blend_s: float, fallback: 
         Style.CONSERVATIVE,
         "gap_keep_fallback" if fallback else "gap_keep",
         [{"scale": b, "blend_s": blend_s, "headway_s": h} for b, h in combos],
-        scene.path(),
         scene.speed_log_fine * _blends(tuple((b, blend_s) for b, _ in combos)),
         np.array([h for _, h in combos]),
         stage=1,
@@ -571,9 +578,9 @@ def _decel_centre(scene: _Scene) -> _Family:
         Style.CONSERVATIVE,
         "decel_centre",
         params,
-        scene.path(centred=centred),
         np.stack(out_targets),
         np.full(len(params), 2.0),
+        centred=centred,
         stage=2,
     )
 
@@ -601,7 +608,6 @@ def _truncate(scene: _Scene) -> _Family:
             {"stop_distance_m": float(d), "stop_fraction": float(f), "stop_decel_mps2": float(b)}
             for d, f, b in zip(stops, fraction, decels)
         ],
-        path,
         np.repeat(scene.speed_log_fine[None], len(options), axis=0),
         np.full(len(options), 2.0),
         stop_m=stops,
@@ -665,11 +671,11 @@ def build_style_pool(
     pose = ego.world_pose_se2 if world_pose_se2 is None else np.asarray(world_pose_se2, dtype=np.float64)
     use_map = map if map is not None and not map.is_empty else None
     kf = _Keyframe(token, int(timestamp_ns), ego, logged, forecast, use_map, pose, scorer)
-    return _choose(kf, _retime([(kf.scene, f) for f in kf.families]))
+    return _choose_all([kf])[0]
 
 
 class _Keyframe:
-    """One keyframe's inputs, its scene and its candidate families (before they are driven)."""
+    """One keyframe's inputs, its scene and its candidate families (before they are driven), in pool order."""
 
     def __init__(
         self,
@@ -688,6 +694,7 @@ class _Keyframe:
         self.forecast, self.map, self.pose, self.scorer = forecast, use_map, pose, scorer
         scene = _Scene(ego, logged, forecast, use_map, pose, logged_states)
         self.scene = scene
+        # (_decel_centre's path, moved onto the lane, is only built when the family is driven)
         self.families = [
             _aggressive(scene, AGGRESSIVE_SCALES, AGGRESSIVE_BLEND_S, fallback=False),
             _aggressive(scene, AGGRESSIVE_FALLBACK_SCALES, (FALLBACK_BLEND_S,), fallback=True),
@@ -697,37 +704,134 @@ class _Keyframe:
             _gap_keep(scene, CONSERVATIVE_FALLBACK_SCALES, FALLBACK_BLEND_S, fallback=True),
         ]
 
-
-def _choose(kf: _Keyframe, family_poses: Sequence[np.ndarray]) -> StylePool:
-    """Score the keyframe's candidates (driven: ``family_poses``, one (C, 8, 3) per family) and keep one per
-    style; see the module docstring."""
-    return _choose_all([kf], [family_poses])[0]
-
-
-def _choose_all(kfs: Sequence[_Keyframe], family_poses: Sequence[Sequence[np.ndarray]]) -> list[StylePool]:
-    """:func:`_choose` for many keyframes of one log, their candidates scored in one call."""
-    pools = [_pool(kf, poses) for kf, poses in zip(kfs, family_poses)]
-    scenes = []
-    for kf, pool in zip(kfs, pools):
-        # EP relative to the logged drive: its raw progress, measured as the scorer measures it
-        normal_progress = float(
+    @cached_property
+    def logged_progress_m(self) -> float:
+        """The logged drive's raw progress, measured as the scorer measures it: what EP is relative to."""
+        states = self.scene.logged_states
+        return float(
             raw_progress_of_states(
-                kf.scene.logged_states, kf.ego, map=kf.map, world_pose_se2=kf.pose, reference_poses=kf.logged
+                states, self.ego, map=self.map, world_pose_se2=self.pose, reference_poses=self.logged
             )[0]
         )
-        poses = np.stack([c.poses for c in pool])
-        scenes.append(ScoringScene(poses, kf.ego, kf.forecast, kf.pose, kf.logged, normal_progress))
-    use_map = kfs[0].map if kfs else None
-    results = score_scenes(scenes, map=use_map)
-    return [_keep(kf, pool, sc.candidates, r) for kf, pool, sc, r in zip(kfs, pools, scenes, results)]
 
 
-def _pool(kf: _Keyframe, family_poses: Sequence[np.ndarray]) -> list[_Candidate]:
-    """The keyframe's candidates: the logged drive (normal), then every family's."""
+def _choose_all(kfs: Sequence[_Keyframe]) -> list[StylePool]:
+    """Drive and score the candidates of many keyframes of one log (together) and keep one per style each.
+
+    Lazily, in at most two rounds. The first drives and scores every keyframe's first-round families (the
+    regular aggressive candidates and the first conservative stage, :attr:`_Family.first_round`). Where a
+    regular aggressive candidate is comfortable and a stage-1 one is clean and comfortable, no other candidate
+    can be kept (:func:`_keep`): that keyframe is settled. The second round drives the other families of the
+    keyframes left open and scores their whole pool. A candidate is driven on its own, simulated with its whole
+    pool (:func:`_score`) and its EP is measured against the logged progress, so its scores do not depend on
+    which others are scored: every pool is the one scoring all candidates at once gives. (One thing does look
+    at the scored candidates together: whether a lane lies near them, which decides whether DDC is measured.
+    A keyframe whose first round finds none, on a map with lanes, is left open too.)
+    """
+    driven: list[list[np.ndarray | None]] = [[None] * len(kf.families) for kf in kfs]
+    _drive(kfs, driven, first_round_only=True)
+    pools = [_pool(kf, poses) for kf, poses in zip(kfs, driven)]
+    first_rows = [_first_round_rows(kf) for kf in kfs]
+    results = [
+        _spread(r, rows, len(pool))
+        for r, rows, pool in zip(_score(kfs, pools, first_rows), first_rows, pools)
+    ]
+    open_ = [k for k, kf in enumerate(kfs) if not _settled(kf, pools[k], results[k])]
+    if open_:
+        later = [kfs[k] for k in open_]
+        _drive(later, [driven[k] for k in open_], first_round_only=False)
+        for k in open_:
+            pools[k] = _pool(kfs[k], driven[k])
+        for k, r in zip(open_, _score(later, [pools[k] for k in open_], [None] * len(open_))):
+            results[k] = r
+    return [_keep(kf, pool, _poses(pool), r) for kf, pool, r in zip(kfs, pools, results)]
+
+
+def _drive(
+    kfs: Sequence[_Keyframe], driven: Sequence[list[np.ndarray | None]], *, first_round_only: bool
+) -> None:
+    """Drive the keyframes' families not driven yet (the first-round ones only, or all), all together: fills
+    ``driven`` (per keyframe, one (C, 8, 3) per family, None where not driven)."""
+    jobs = [
+        (k, j)
+        for k, kf in enumerate(kfs)
+        for j, fam in enumerate(kf.families)
+        if driven[k][j] is None and (fam.first_round or not first_round_only)
+    ]
+    for (k, j), poses in zip(jobs, _retime([(kfs[k].scene, kfs[k].families[j]) for k, j in jobs])):
+        driven[k][j] = poses
+
+
+def _pool(kf: _Keyframe, family_poses: Sequence[np.ndarray | None]) -> list[_Candidate]:
+    """The keyframe's candidates: the logged drive (normal), then every family's (all zero poses where the
+    family is not driven: such candidates are never scored, so never kept)."""
     pool = [_Candidate(Style.NORMAL, "logged", {}, kf.logged)]
     for fam, fam_poses in zip(kf.families, family_poses):
-        pool += fam.candidates(fam_poses)
+        pool += fam.candidates(np.zeros((len(fam), TRAJ_STEPS, 3)) if fam_poses is None else fam_poses)
     return pool
+
+
+def _poses(pool: Sequence[_Candidate]) -> np.ndarray:
+    return np.stack([c.poses for c in pool])  # (N, 8, 3)
+
+
+def _first_round_rows(kf: _Keyframe) -> np.ndarray:
+    """Where in the keyframe's pool the logged drive and the first-round families' candidates are."""
+    rows, at = [0], 1
+    for fam in kf.families:
+        if fam.first_round:
+            rows += range(at, at + len(fam))
+        at += len(fam)
+    return np.array(rows)
+
+
+def _score(
+    kfs: Sequence[_Keyframe], pools: Sequence[list[_Candidate]], rows: Sequence[np.ndarray | None]
+) -> list[ScoreResult]:
+    """Score the candidates ``rows`` (None: all) of each keyframe's pool, every keyframe in one call. The whole
+    pool is simulated with them: a candidate's states round as they do when its whole pool is scored."""
+    scenes = [
+        ScoringScene(_poses(pool), kf.ego, kf.forecast, kf.pose, kf.logged, kf.logged_progress_m, rows=r)
+        for kf, pool, r in zip(kfs, pools, rows)
+    ]
+    return score_scenes(scenes, map=kfs[0].map if kfs else None)
+
+
+def _spread(result: ScoreResult, rows: np.ndarray, n: int) -> ScoreResult:
+    """The scores of the candidates ``rows`` as scores of all ``n``: NaN for the others (neither comfortable
+    nor clean, so never kept)."""
+
+    def spread(values: np.ndarray) -> np.ndarray:
+        out = np.full(n, np.nan)
+        out[rows] = values
+        return out
+
+    r = result
+    return replace(
+        r,
+        nc=spread(r.nc),
+        dac=spread(r.dac),
+        ddc=spread(r.ddc),
+        lk=spread(r.lk),
+        ep=spread(r.ep),
+        ttc=spread(r.ttc),
+        comfort=spread(r.comfort),
+        pdms=spread(r.pdms),
+        progress_m=spread(r.progress_m),
+    )
+
+
+def _settled(kf: _Keyframe, pool: Sequence[_Candidate], result: ScoreResult) -> bool:
+    """Whether the first round's scores (``result``, spread over the pool) decide what :func:`_keep` keeps: a
+    comfortable regular aggressive candidate, a clean and comfortable stage-1 one, and, on a map with lanes, a
+    lane near the candidates (DDC measured)."""
+    comfortable = result.comfort == 1.0
+    aggressive = np.array([c.style is Style.AGGRESSIVE and not c.fallback for c in pool])
+    stage_1 = np.array([c.stage == 1 and not c.fallback for c in pool])
+    lanes_known = kf.map is None or not kf.map.lanes or not np.isnan(result.ddc).all()
+    return bool(
+        (aggressive & comfortable).any() and (stage_1 & comfortable & _clean(result)).any() and lanes_known
+    )
 
 
 def _keep(kf: _Keyframe, pool: list[_Candidate], poses: np.ndarray, result: ScoreResult) -> StylePool:
@@ -813,7 +917,8 @@ def style_pools_for_sequence(
     A frame has a full future when the 8 keyframes after it exist and follow each other at 0.5 s (+- 0.1 s).
     The logged future and the forecasts (oracle: the next 8 keyframes' agents; causal: this frame's) are built
     here. The keyframes' candidates are driven (:func:`_retime`) and scored (``scoring.pdm.score_scenes``) in
-    batches of 32 keyframes; every pool is the one :func:`build_style_pool` makes for its keyframe alone.
+    batches of 32 keyframes, in two rounds (:func:`_choose_all`); every pool is the one
+    :func:`build_style_pool` makes for its keyframe alone.
     """
     if len(ego_states) != len(agents):
         raise ValueError(f"{len(ego_states)} ego states but {len(agents)} agent frames")
@@ -843,10 +948,7 @@ def style_pools_for_sequence(
                     ego.token, int(ego.timestamp_ns), ego, logged[k], forecast, use_map, pose, mode, sim
                 )
             )
-        # drive the keyframes' candidates together, then choose per keyframe
-        driven = iter(_retime([(kf.scene, f) for kf in kfs for f in kf.families]))
-        chosen = _choose_all(kfs, [[next(driven) for _ in kf.families] for kf in kfs])
-        for i, pool in zip(chunk, chosen):
+        for i, pool in zip(chunk, _choose_all(kfs)):
             out[i] = pool
     built = sum(p is not None for p in out)
     log.info("style pools: %d of %d keyframes (the rest lack a full 4 s future)", built, len(out))

@@ -678,3 +678,38 @@ def test_scenes_scored_together_equal_each_scored_alone(tmp_path) -> None:  # ty
                 assert np.array_equal(getattr(alone, key), getattr(got, key), equal_nan=True), key
             assert alone.ep_normaliser_m == got.ep_normaliser_m and alone.progress_reference == got.progress_reference
         assert any(len(r) and np.nanmin(r.pdms) < np.nanmax(r.pdms) for r in together)  # the scenes are not trivial
+
+
+def test_scoring_some_rows_gives_them_what_scoring_all_gives() -> None:
+    """score_scenes with ``rows`` (the style pool's lazy rounds): the scored candidates get their bits from
+    scoring the whole pool -- the others may be placeholders -- DDC aside where no lane is near them."""
+    from d3moe_logs.scoring.pdm import ScoringScene, score_scenes
+
+    rng = np.random.default_rng(11)
+    ego = ego_state(10.0, accel=0.5)
+    t = 0.5 * np.arange(1, 9)
+    forecast = causal_forecast(_SCENE_AGENTS)
+    scenes, subsets = [], []
+    for n in (37, 20, 9):  # odd and even pools: BLAS rounds the last row of an odd block its own way
+        cand = np.zeros((n, 8, 3))
+        cand[:, :, 0] = (10.0 * rng.uniform(0.5, 1.3, (n, 1))) * t
+        cand[:, :, 1] = rng.uniform(-0.5, 0.5, (n, 1)) * t**2
+        cand[:, :, 2] = np.arctan2(2 * cand[:, :, 1], np.maximum(cand[:, :, 0], 1e-3))
+        scenes.append(ScoringScene(cand, ego, forecast, None, cand[0], 15.0))
+        subsets.append(np.flatnonzero(rng.uniform(size=n) < 0.4))
+    for road in (None, two_lane_road()):
+        everything = score_scenes(scenes, map=road)
+        placeholders = []
+        for sc, rows in zip(scenes, subsets):
+            only = np.zeros_like(sc.candidates)
+            only[rows] = sc.candidates[rows]
+            placeholders.append(ScoringScene(only, ego, forecast, None, sc.reference_poses, 15.0, rows=rows))
+        for rows, full, some in zip(subsets, everything, score_scenes(placeholders, map=road)):
+            assert len(some) == len(rows)
+            for key in ("nc", "dac", "lk", "ep", "ttc", "comfort", "pdms", "progress_m"):
+                assert np.array_equal(getattr(full, key)[rows], getattr(some, key), equal_nan=True), key
+            if not np.isnan(some.ddc).all():
+                assert np.array_equal(full.ddc[rows], some.ddc)
+            assert (some.ep_normaliser_m, some.has_map) == (full.ep_normaliser_m, full.has_map)
+    with pytest.raises(ValueError):
+        score_scenes([ScoringScene(scenes[0].candidates, ego, forecast, rows=np.array([3, 2]))])

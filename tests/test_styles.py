@@ -13,8 +13,9 @@ from d3moe_logs.contract import Style
 from d3moe_logs.geometry import global_to_local_se2, yaw_to_quat_wxyz
 from d3moe_logs.kinematics import FEATURE_NAMES
 from d3moe_logs.maps import Lane, MapData, Polygon
-from d3moe_logs.records import Agents, EgoState, StylePool
+from d3moe_logs.records import Agents, EgoState, StylePool, encode
 from d3moe_logs.scoring import ScorerMode, causal_forecast, oracle_forecast, score_trajectories
+from d3moe_logs.scoring.pdm import ScoringScene, score_scenes
 from d3moe_logs.styles import build_style_pool, style_pools_for_sequence
 
 Pose = tuple[float, float, float]
@@ -254,3 +255,82 @@ def test_a_sequence_gives_each_keyframe_the_pool_it_gets_alone(monkeypatch: pyte
             for got, want in zip(pool.trajectories, alone.trajectories):
                 assert (got.rule, got.params, got.scores) == (want.rule, want.params, want.scores)
                 np.testing.assert_array_equal(got.poses, want.poses)
+
+
+def _pool_scoring_everything(kf: styles._Keyframe) -> StylePool:
+    """The pool as it was made before the lazy cascade: every family driven, every candidate scored at once."""
+    pool = styles._pool(kf, styles._retime([(kf.scene, f) for f in kf.families]))
+    poses = styles._poses(pool)
+    scene = ScoringScene(poses, kf.ego, kf.forecast, kf.pose, kf.logged, kf.logged_progress_m)
+    return styles._keep(kf, pool, poses, score_scenes([scene], map=kf.map)[0])
+
+
+def test_the_lazy_cascade_keeps_what_scoring_every_candidate_keeps() -> None:
+    """The pool scores the later families (fallbacks, stages 2 and 3) only where the first round leaves the
+    choice open; what it keeps, with its scores, must be what scoring all candidates keeps."""
+
+    def drift(t: float) -> Pose:
+        u = min(t / 2.0, 1.0)
+        return (10.0 * t, 1.2 * (10 * u**3 - 15 * u**4 + 6 * u**5), 0.0)
+
+    def traffic(t: float, ego: Pose) -> Agents:  # a slow lead and a parked car, given in the ego frame
+        return Agents(
+            int(round(t * 1e9)),
+            np.array(
+                [
+                    [22.0 + 4.0 * t - ego[0], 0.2, 0.0, 4.6, 1.9, 1.6, 0.0],
+                    [60.0 - ego[0], 2.5, 0.0, 4.6, 1.9, 1.6, 0.0],
+                ]
+            ),
+            ("vehicle", "vehicle"),
+            np.array([[4.0, 0.0, 0.0], [0.0, 0.0, 0.0]]),
+            ("lead", "parked"),
+        )
+
+    far_lane = MapData(lanes=(Lane("far", np.array([[-100.0, 300.0], [400.0, 300.0]]), 3.8),), name="far")
+    cases = [
+        (sequence(straight(), n=10), None),
+        (sequence(drift, n=10), _road(half_width=1.9)),  # stage 2: back onto the lane
+        (sequence(straight(), n=10), _road(end_x=28.0, lanes=False)),  # stage 3: stop before the end
+        (sequence(straight(), n=10, agents_at=traffic), _road()),
+        (sequence(drift, n=10, agents_at=traffic), _road(half_width=1.9)),
+        (sequence(straight(), n=10, lateral_accel=8.0), _road()),  # nothing comfortable: both fallbacks
+        (sequence(straight(), n=10), far_lane),  # no lane near the first round's candidates
+    ]
+    rules = set()
+    for (egos, agents), road in cases:
+        for i in range(len(egos) - 8):
+            future = list(zip(egos[i + 1 : i + 9], agents[i + 1 : i + 9]))
+            logged = global_to_local_se2(
+                egos[i].world_pose_se2, np.stack([e.world_pose_se2 for e, _ in future])
+            )
+            forecast = oracle_forecast(agents[i], egos[i], future)
+            ego = egos[i]
+            lazy = build_style_pool(
+                token=ego.token,
+                timestamp_ns=ego.timestamp_ns,
+                ego=ego,
+                logged_future=logged,
+                forecast=forecast,
+                map=road,
+            )
+            kf = styles._Keyframe(
+                ego.token,
+                ego.timestamp_ns,
+                ego,
+                logged,
+                forecast,
+                road,
+                ego.world_pose_se2,
+                ScorerMode.ORACLE,
+            )
+            assert encode(lazy) == encode(_pool_scoring_everything(kf))
+            rules |= {lazy[Style.AGGRESSIVE].rule, lazy[Style.CONSERVATIVE].rule}
+    assert rules >= {
+        "speed_scale",
+        "speed_scale_fallback",
+        "gap_keep",
+        "decel_centre",
+        "truncate",
+        "gap_keep_fallback",
+    }

@@ -166,7 +166,7 @@ def score_trajectories(
 
 @dataclass(frozen=True, eq=False)
 class ScoringScene:
-    """One scene's arguments of :func:`score_trajectories` (all but the map)."""
+    """One scene's arguments of :func:`score_trajectories` (all but the map), and which candidates to score."""
 
     candidates: np.ndarray  # (N, 8, 3) or (8, 3)
     ego: EgoState
@@ -174,6 +174,7 @@ class ScoringScene:
     world_pose_se2: np.ndarray | None = None
     reference_poses: np.ndarray | None = None
     ep_normaliser_m: float | None = None
+    rows: np.ndarray | None = None  # (R,) increasing indices of the candidates to score; None: all
 
 
 def _stacked_forecast(forecasts: Sequence[AgentForecast]) -> AgentForecast:
@@ -224,7 +225,16 @@ def score_scenes(
     """:func:`score_trajectories` of several scenes on one map at once, one result per scene, each exactly
     (bit for bit) the one its scene gets alone. Scoring the candidates of many keyframes of a log together
     saves most of the per-call cost when each has only a few dozen candidates; candidates of a scene that
-    simulate to the same states are scored once."""
+    simulate to the same states are scored once.
+
+    A scene's ``rows`` scores only those of its candidates (its result holds R candidates, in that order).
+    All of them are still simulated -- where a row's states round in the last bit depends on how many rows
+    share its BLAS call (``simulate.blockwise_matmul``) -- so the others only need the right shape (any
+    placeholder will do). Each scored candidate then gets exactly what it gets when all are scored, except
+    for two things that look at the scored candidates together: the default EP normaliser (pass
+    ``ep_normaliser_m``), and whether the scene has lanes nearby at all: DDC is absent (NaN) for every
+    candidate when no lane lies near the scored ones, even if one lies near the others.
+    """
     cands = []
     for sc in scenes:
         cand = np.asarray(sc.candidates, dtype=np.float64)
@@ -232,6 +242,10 @@ def score_scenes(
             cand = cand[None]
         if cand.ndim != 3 or cand.shape[1:] != (TRAJ_STEPS, 3):
             raise ValueError(f"candidates must have shape (N, {TRAJ_STEPS}, 3), got {cand.shape}")
+        if sc.rows is not None:
+            r = np.asarray(sc.rows)
+            if r.ndim != 1 or (len(r) and (r[0] < 0 or r[-1] >= len(cand) or (np.diff(r) <= 0).any())):
+                raise ValueError(f"rows must be increasing indices of the {len(cand)} candidates")
         cands.append(cand)
     if not scenes:
         return []
@@ -250,6 +264,16 @@ def score_scenes(
 
     states = simulate_scenes(np.concatenate(cands), [sc.ego for sc in scenes], row_start)
     comfort_all = metrics.comfort(states, layout)  # every row: its filters are row-count dependent products
+    if any(sc.rows is not None for sc in scenes):  # from here on, the scored rows only
+        picked = [
+            np.arange(len(c)) if sc.rows is None else np.asarray(sc.rows, dtype=np.int64)
+            for sc, c in zip(scenes, cands)
+        ]
+        scored = np.concatenate([start + p for start, p in zip(row_start[:-1].tolist(), picked)])
+        states, comfort_all = states.rows(scored), comfort_all[scored]
+        row_start = np.concatenate([[0], np.cumsum([len(p) for p in picked])]).astype(np.int64)
+        layout = metrics.SceneLayout(row_start, agent_start)
+        n_total = int(row_start[-1])
     # the other subscores are functions of a row's states (and its scene): candidates that simulate to the
     # same states (a time gap with no lead, ...) are scored once, then every row reads its first twin's scores
     keep, twin_of = _distinct_rows(states, layout.scene_of_row)

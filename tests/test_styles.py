@@ -210,28 +210,38 @@ def test_causal_mode_is_recorded_and_inputs_are_checked() -> None:
         )
 
 
-def test_a_sequence_gives_each_keyframe_the_pool_it_gets_alone(monkeypatch: pytest.MonkeyPatch) -> None:
-    """The sequence drives many keyframes' candidates together (in chunks); every pool must be exactly the
-    one build_style_pool makes for that keyframe alone."""
+def _drift(t: float) -> Pose:
+    """Along x at 10 m/s, easing 1.2 m to the left over the first 2 s."""
+    u = min(t / 2.0, 1.0)
+    return (10.0 * t, 1.2 * (10 * u**3 - 15 * u**4 + 6 * u**5), 0.0)
 
-    def traffic(t: float, ego: Pose) -> Agents:  # a slower lead and a parked car, given in the ego frame
+
+def _traffic(*, lead_x: float, lead_v: float, parked_x: float) -> Callable[[float, Pose], Agents]:
+    """A slower lead in the ego's lane and a parked car beside it, given in the ego frame."""
+
+    def at(t: float, ego: Pose) -> Agents:
         return Agents(
             int(round(t * 1e9)),
             np.array(
                 [
-                    [30.0 + 6.0 * t - ego[0], 0.2, 0.0, 4.6, 1.9, 1.6, 0.0],
-                    [70.0 - ego[0], 2.5, 0.0, 4.6, 1.9, 1.6, 0.0],
+                    [lead_x + lead_v * t - ego[0], 0.2, 0.0, 4.6, 1.9, 1.6, 0.0],
+                    [parked_x - ego[0], 2.5, 0.0, 4.6, 1.9, 1.6, 0.0],
                 ]
             ),
             ("vehicle", "vehicle"),
-            np.array([[6.0, 0.0, 0.0], [0.0, 0.0, 0.0]]),
+            np.array([[lead_v, 0.0, 0.0], [0.0, 0.0, 0.0]]),
             ("lead", "parked"),
         )
 
-    def drift(t: float) -> Pose:
-        u = min(t / 2.0, 1.0)
-        return (10.0 * t, 1.2 * (10 * u**3 - 15 * u**4 + 6 * u**5), 0.0)
+    return at
 
+
+def test_a_sequence_gives_each_keyframe_the_pool_it_gets_alone(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The sequence drives many keyframes' candidates together (in chunks); every pool must be exactly the
+    one build_style_pool makes for that keyframe alone."""
+
+    traffic = _traffic(lead_x=30.0, lead_v=6.0, parked_x=70.0)
+    drift = _drift
     monkeypatch.setattr(styles, "_RETIME_CHUNK", 3)
     for pose_at, road in ((drift, _road(half_width=1.9)), (straight(), _road(end_x=60.0, lanes=False))):
         egos, agents = sequence(pose_at, n=14, agents_at=traffic)
@@ -269,24 +279,7 @@ def test_the_lazy_cascade_keeps_what_scoring_every_candidate_keeps() -> None:
     """The pool scores the later families (fallbacks, stages 2 and 3) only where the first round leaves the
     choice open; what it keeps, with its scores, must be what scoring all candidates keeps."""
 
-    def drift(t: float) -> Pose:
-        u = min(t / 2.0, 1.0)
-        return (10.0 * t, 1.2 * (10 * u**3 - 15 * u**4 + 6 * u**5), 0.0)
-
-    def traffic(t: float, ego: Pose) -> Agents:  # a slow lead and a parked car, given in the ego frame
-        return Agents(
-            int(round(t * 1e9)),
-            np.array(
-                [
-                    [22.0 + 4.0 * t - ego[0], 0.2, 0.0, 4.6, 1.9, 1.6, 0.0],
-                    [60.0 - ego[0], 2.5, 0.0, 4.6, 1.9, 1.6, 0.0],
-                ]
-            ),
-            ("vehicle", "vehicle"),
-            np.array([[4.0, 0.0, 0.0], [0.0, 0.0, 0.0]]),
-            ("lead", "parked"),
-        )
-
+    drift, traffic = _drift, _traffic(lead_x=22.0, lead_v=4.0, parked_x=60.0)
     far_lane = MapData(lanes=(Lane("far", np.array([[-100.0, 300.0], [400.0, 300.0]]), 3.8),), name="far")
     cases = [
         (sequence(straight(), n=10), None),

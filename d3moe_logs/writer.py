@@ -36,11 +36,31 @@ class MessageSink:
     def __init__(self) -> None:
         self._proto_schema_data: dict[str, bytes] = {}
         self._topic_channels: dict[tuple[str, str], int] = {}  # (topic, schema name) -> channel id
+        self._schemas: dict[tuple[str, str, bytes], int] = {}
+        self._channels: dict[tuple[str, int, str, tuple[tuple[str, str], ...]], int] = {}
 
     def schema_id(self, name: str, encoding: str, data: bytes) -> int:
-        raise NotImplementedError
+        """Register a schema once (by name, encoding and bytes) and return its id."""
+        key = (name, encoding, data)
+        sid = self._schemas.get(key)
+        if sid is None:
+            sid = self._schemas[key] = self._register_schema(name, encoding, data)
+        return sid
 
     def channel_id(self, topic: str, schema_id: int, message_encoding: str, metadata: dict[str, str] | None = None) -> int:
+        """Register a channel once (by topic, schema, encoding and metadata) and return its id."""
+        key = (topic, schema_id, message_encoding, tuple(sorted((metadata or {}).items())))
+        cid = self._channels.get(key)
+        if cid is None:
+            cid = self._channels[key] = self._register_channel(topic, schema_id, message_encoding, dict(metadata or {}))
+        return cid
+
+    def _register_schema(self, name: str, encoding: str, data: bytes) -> int:
+        """A new schema's id (called once per distinct schema)."""
+        raise NotImplementedError
+
+    def _register_channel(self, topic: str, schema_id: int, message_encoding: str, metadata: dict[str, str]) -> int:
+        """A new channel's id (called once per distinct channel)."""
         raise NotImplementedError
 
     def write(self, channel_id: int, data: bytes, *, log_time_ns: int, publish_time_ns: int | None = None, sequence: int = 0) -> None:
@@ -116,8 +136,6 @@ class LogWriter(MessageSink):
         self._tmp_path: Path | None = None
         self._stream: IO[bytes] | None = None
         self._writer: ChunkedWriter | None = None
-        self._schemas: dict[tuple[str, str, bytes], int] = {}
-        self._channels: dict[tuple[str, int, str, tuple[tuple[str, str], ...]], int] = {}
         self.messages_written = 0
         self.bytes_in_messages = 0
 
@@ -173,24 +191,11 @@ class LogWriter(MessageSink):
         return self._writer
 
     # -- registration ----------------------------------------------------------------------------
-    def schema_id(self, name: str, encoding: str, data: bytes) -> int:
-        """Register a schema once (by name, encoding and bytes) and return its id."""
-        key = (name, encoding, data)
-        sid = self._schemas.get(key)
-        if sid is None:
-            sid = self._w.register_schema(name=name, encoding=encoding, data=data)
-            self._schemas[key] = sid
-        return sid
+    def _register_schema(self, name: str, encoding: str, data: bytes) -> int:
+        return self._w.register_schema(name=name, encoding=encoding, data=data)
 
-    def channel_id(self, topic: str, schema_id: int, message_encoding: str, metadata: dict[str, str] | None = None) -> int:
-        key = (topic, schema_id, message_encoding, tuple(sorted((metadata or {}).items())))
-        cid = self._channels.get(key)
-        if cid is None:
-            cid = self._w.register_channel(
-                topic=topic, message_encoding=message_encoding, schema_id=schema_id, metadata=metadata or {}
-            )
-            self._channels[key] = cid
-        return cid
+    def _register_channel(self, topic: str, schema_id: int, message_encoding: str, metadata: dict[str, str]) -> int:
+        return self._w.register_channel(topic=topic, message_encoding=message_encoding, schema_id=schema_id, metadata=metadata)
 
     # -- messages --------------------------------------------------------------------------------
     def write(self, channel_id: int, data: bytes, *, log_time_ns: int, publish_time_ns: int | None = None, sequence: int = 0) -> None:

@@ -32,8 +32,6 @@ class RecordingSink(MessageSink):
     def __init__(self) -> None:
         super().__init__()
         self._ops: list[Op] = []
-        self._schemas: dict[tuple[str, str, bytes], int] = {}
-        self._channels: dict[tuple[str, int, str, tuple[tuple[str, str], ...]], int] = {}
 
     def take(self) -> list[Op]:
         ops, self._ops = self._ops, []
@@ -45,20 +43,14 @@ class RecordingSink(MessageSink):
     def abort(self) -> None:
         self._ops = []
 
-    def schema_id(self, name: str, encoding: str, data: bytes) -> int:
-        key = (name, encoding, data)
-        sid = self._schemas.get(key)
-        if sid is None:
-            sid = self._schemas[key] = len(self._schemas) + 1
-            self._ops.append(("S", sid, name, encoding, data))
+    def _register_schema(self, name: str, encoding: str, data: bytes) -> int:
+        sid = len(self._schemas) + 1
+        self._ops.append(("S", sid, name, encoding, data))
         return sid
 
-    def channel_id(self, topic: str, schema_id: int, message_encoding: str, metadata: dict[str, str] | None = None) -> int:
-        key = (topic, schema_id, message_encoding, tuple(sorted((metadata or {}).items())))
-        cid = self._channels.get(key)
-        if cid is None:
-            cid = self._channels[key] = len(self._channels) + 1
-            self._ops.append(("C", cid, topic, schema_id, message_encoding, dict(metadata or {})))
+    def _register_channel(self, topic: str, schema_id: int, message_encoding: str, metadata: dict[str, str]) -> int:
+        cid = len(self._channels) + 1
+        self._ops.append(("C", cid, topic, schema_id, message_encoding, metadata))
         return cid
 
     def write(self, channel_id: int, data: bytes, *, log_time_ns: int, publish_time_ns: int | None = None, sequence: int = 0) -> None:

@@ -13,6 +13,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+from google.protobuf.message import Message as ProtoMessage
 
 from d3moe_logs import foxglove as fx
 from d3moe_logs import markers
@@ -67,6 +68,21 @@ def cached_transform(parent: str, child: str, parent_from_child: np.ndarray) -> 
     return _transform_from_bytes(parent, child, m.tobytes())
 
 
+def timestamp_field(log_time_ns: int) -> bytes:
+    """Field 1, ``timestamp``, of a foxglove message that has it there (CameraCalibration, CompressedImage, ...).
+
+    Fields are serialized in number order, so this joined before the message's other fields serialized without
+    it (:func:`without_timestamp`) is the message's own serialization: messages that repeat at every keyframe
+    but for the time are serialized once per value."""
+    return fx.CameraCalibration(timestamp=fx.timestamp(log_time_ns)).SerializeToString()
+
+
+def without_timestamp(msg: ProtoMessage) -> bytes:
+    """``msg`` serialized without its ``timestamp`` field (cleared here), to follow :func:`timestamp_field`."""
+    msg.ClearField("timestamp")
+    return msg.SerializeToString()
+
+
 @functools.lru_cache(maxsize=256)
 def _calibration_fields(name: str, intrinsic: bytes, distortion: bytes, width: int, height: int) -> bytes:
     msg = fx.camera_calibration(
@@ -77,16 +93,14 @@ def _calibration_fields(name: str, intrinsic: bytes, distortion: bytes, width: i
         width=width,
         height=height,
     )
-    msg.ClearField("timestamp")
-    return msg.SerializeToString()
+    return without_timestamp(msg)
 
 
 def calibration_bytes(log_time_ns: int, cam: CameraFrame) -> bytes:
     """The serialized ``foxglove.CameraCalibration`` of ``cam`` at ``log_time_ns``.
 
-    Calibrations repeat at every keyframe, so all fields but the timestamp are serialized once per camera
-    and value. The timestamp is field 1, the first one written, so the two parts joined are exactly
-    the message's own serialization (``test_calibration_bytes_equal_the_message``)."""
+    All fields but the timestamp are serialized once per camera and value (:func:`timestamp_field`;
+    ``test_calibration_bytes_equal_the_message``)."""
     fields = _calibration_fields(
         cam.name,
         np.ascontiguousarray(cam.intrinsic, dtype=np.float64).tobytes(),
@@ -94,7 +108,7 @@ def calibration_bytes(log_time_ns: int, cam: CameraFrame) -> bytes:
         int(cam.width),
         int(cam.height),
     )
-    return fx.CameraCalibration(timestamp=fx.timestamp(log_time_ns)).SerializeToString() + fields
+    return timestamp_field(log_time_ns) + fields
 
 
 def _varint(n: int) -> bytes:
@@ -118,7 +132,7 @@ def compressed_image_bytes(log_time_ns: int, frame_id: str, data: bytes | memory
     ones out), so the timestamp's part, the data field (tag 0x12, a varint length, the bytes) and the cached
     format and frame id joined are the message's own serialization (``test_compressed_image_bytes_equal_the_message``).
     """
-    head = fx.CompressedImage(timestamp=fx.timestamp(log_time_ns)).SerializeToString()
+    head = timestamp_field(log_time_ns)
     tail = _image_tail(frame_id, fmt)
     if not len(data):
         return head + tail

@@ -249,3 +249,15 @@ def test_detections_into_ego_frame() -> None:
     agents = m.agents_in_ego(d, ego_from_lidar, 5)
     np.testing.assert_allclose(agents.boxes[0, :3], [1.0, 10.0, 0.5], atol=1e-12)
     assert agents.boxes[0, 6] == pytest.approx(0.3 + math.pi / 2)
+
+
+def test_calibration_bytes_equal_the_message() -> None:
+    """The ROS calibration, its fields but the timestamp cached, is the message's own serialization."""
+    from d3moe_converters.rosbag.convert import _calibration, _calibration_bytes
+
+    cal = m.Intrinsics("cam0", 640, 0, "plumb_bob", (-0.1, 0.01, 0.0, 0.0, 0.0),
+                       (500.0, 0.0, 320.0, 0.0, 500.0, 240.0, 0.0, 0.0, 1.0), (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0),
+                       (500.0, 0.0, 320.0, 0.0, 0.0, 500.0, 240.0, 0.0, 0.0, 0.0, 1.0, 0.0))  # fmt: skip
+    for t in (0, 5, 1_700_000_000_123_456_789):
+        for c in (cal, None):
+            assert _calibration_bytes(t, "CAM", c, 640, 480) == _calibration(t, "CAM", c, 640, 480).SerializeToString()

@@ -60,6 +60,8 @@ from d3moe_logs.logbuild import (
     cached_transform,
     compressed_image_bytes,
     image_size,
+    timestamp_field,
+    without_timestamp,
     write_frame,
 )
 from d3moe_logs.metadata import LogMetadata
@@ -640,15 +642,12 @@ def _calibration(t: int, name: str, cal: m.Intrinsics | None, width: int, height
 
 @functools.lru_cache(maxsize=256)
 def _calibration_fields(name: str, cal: m.Intrinsics | None, width: int, height: int) -> bytes:
-    msg = _calibration(0, name, cal, width, height)
-    msg.ClearField("timestamp")
-    return msg.SerializeToString()
+    return without_timestamp(_calibration(0, name, cal, width, height))
 
 
 def _calibration_bytes(t: int, name: str, cal: m.Intrinsics | None, width: int, height: int) -> bytes:
-    """``_calibration(...).SerializeToString()``, all but the timestamp (field 1, written first) serialized once
-    per value, as ``logbuild.calibration_bytes`` does."""
-    return CameraCalibration(timestamp=fx.timestamp(t)).SerializeToString() + _calibration_fields(name, cal, width, height)
+    """``_calibration(...).SerializeToString()``, all but the timestamp serialized once per value."""
+    return timestamp_field(t) + _calibration_fields(name, cal, width, height)
 
 
 def _write_state(w: MessageSink, plan: Plan, kf: KeyframePlan, state: KeyframeState, pool: StylePool | None) -> None:

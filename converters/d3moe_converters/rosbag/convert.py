@@ -45,7 +45,6 @@ from d3moe_converters.rosbag.poses import PoseTrack, TfTree
 from d3moe_converters.rosbag.recording import RecordingSink, Replayer, fork_available
 from d3moe_converters.rosbag.rostypes import (
     COMPRESSED_IMAGE,
-    ODOMETRY,
     TF_TYPES,
     clean_frame,
     is_static_tf_topic,
@@ -250,6 +249,9 @@ def _window(opts: RosbagOptions, start_ns: int) -> tuple[int | None, int | None]
     return conv(opts.start_s), conv(opts.end_s)
 
 
+_POSE_KINDS = ("odom", "tf", "tf_static")  # the kinds of message _collect reads raw where it can
+
+
 def _collect(
     src: RosbagSource,
     *,
@@ -284,11 +286,10 @@ def _collect(
     last_info: dict[str, tuple[str, bytes]] = {}
 
     # odometry and tf, the most frequent small messages, are read raw where their layout is the standard one
-    raw_ok = {id(c): src.has_standard_layout(c) for c in src.connections if c.topic in wanted}
+    raw_ok = {id(c): src.has_standard_layout(c) for c in src.connections if wanted.get(c.topic) in _POSE_KINDS}
 
-    def _read_raw(conn: Any, raw: bytes) -> Any:
+    def _read_raw(conn: Any, raw: bytes, odom: bool) -> Any:
         """The OdomSample, or the TfSamples, of one message; through rosbags where raw reading cannot."""
-        odom = conn.msgtype == ODOMETRY
         if raw_ok[id(conn)]:
             try:
                 return m.odometry_sample_from_raw(raw, src.ros_version) if odom else m.tf_samples_from_raw(raw, src.ros_version)
@@ -322,8 +323,8 @@ def _collect(
             intr = m.camera_intrinsics(src.deserialize(raw, conn.msgtype, topic=conn.topic))
             lst.append((t, stamp, intr))
             return
-        if kind == "odom" or kind in ("tf", "tf_static"):
-            samples = _read_raw(conn, raw)
+        if kind in _POSE_KINDS:
+            samples = _read_raw(conn, raw, kind == "odom")
             if kind == "odom":
                 out.odom.append((t, samples))
             else:
@@ -726,10 +727,12 @@ def write_log(
         _finish(w, report, t0)
 
 
-def _style_pools(plan: Plan, states: Sequence[KeyframeState], opts: RosbagOptions) -> AbstractContextManager[StylePoolWorkers | None]:
+def _style_pools(plan: Plan, states: Iterable[KeyframeState], opts: RosbagOptions) -> AbstractContextManager[StylePoolWorkers | None]:
+    """The pools' workers when the plan asks for pools (``states`` is then every keyframe's), else None."""
     if not plan.style_pool:
         return nullcontext(None)
-    return StylePoolWorkers([s.ego for s in states], [s.agents for s in states], workers=opts.workers or default_workers())
+    rows = list(states)
+    return StylePoolWorkers([s.ego for s in rows], [s.agents for s in rows], workers=opts.workers or default_workers())
 
 
 def _finish(w: LogWriter, report: RosbagReport, t0: float) -> None:
@@ -778,7 +781,7 @@ def _write_forked(
         if plan.style_pool:  # the pools need every state first; otherwise each is sent as soon as it is made
             states = list(states)
         rec = RecordingSink()
-        with _style_pools(plan, states if isinstance(states, list) else [], opts) as pools:
+        with _style_pools(plan, states, opts) as pools:
             for i, (kf, state) in enumerate(zip(plan.keyframes, states, strict=True)):
                 pool = pools.get(i) if pools is not None else None
                 _write_state(rec, plan, kf, state, pool)
@@ -870,7 +873,8 @@ def _copy(
         w.add_attachment(a.name, a.data, media_type=a.media_type, log_time_ns=a.log_time, create_time_ns=a.create_time)
     channel_of: dict[tuple[int, int], int] = {}
     if opts.passthrough:
-        for pc, feeders in src.passthrough_channels():
+        channels = src.passthrough_channels()
+        for pc, feeders in channels:
             sid = w.schema_id(pc.schema_name, pc.schema_encoding, pc.schema_data)
             cid = w.channel_id(pc.topic, sid, pc.message_encoding, pc.metadata)
             for c in feeders:
@@ -879,7 +883,7 @@ def _copy(
                 report.notes.append(f"{pc.topic}: the bag has no definition of {pc.schema_name}; rosbags' typestore's used")
             elif pc.definition_from == "none":
                 report.notes.append(f"{pc.topic}: no definition of {pc.schema_name} anywhere; schema left empty")
-        report.passthrough_topics = len({pc.topic for pc, _ in src.passthrough_channels()})
+        report.passthrough_topics = len({pc.topic for pc, _ in channels})
     held: deque[tuple[int, int, bytes]] = deque()
     kfs = plan.keyframes
     nxt = 0

@@ -286,26 +286,18 @@ def compressed_image_from_raw(raw: bytes | memoryview, ros_version: int) -> tupl
     """
     _, _, pos = split_header(raw, ros_version)
     try:
-        if ros_version == 1:
-            (n,) = struct.unpack_from("<I", raw, pos)
-            fmt = bytes(raw[pos + 4 : pos + 4 + n])
-            pos += 4 + n
-            (size,) = struct.unpack_from("<I", raw, pos)
-            pos += 4
-        else:
-            endian = "<" if raw[1] == 1 else ">"
-            pos = 4 + -(-(pos - 4) // 4) * 4
-            (n,) = struct.unpack_from(endian + "I", raw, pos)
-            fmt = bytes(raw[pos + 4 : pos + 4 + max(0, n - 1)])
-            pos = 4 + -(-(pos + 4 + n - 4) // 4) * 4
-            (size,) = struct.unpack_from(endian + "I", raw, pos)
-            pos += 4
+        endian = "<" if ros_version == 1 or raw[1] == 1 else ">"
+        fmt, pos = _string(raw, pos, ros_version, endian)
+        if ros_version != 1:
+            pos = _align(pos, 4)
+        (size,) = struct.unpack_from(endian + "I", raw, pos)
+        pos += 4
     except struct.error as exc:
         raise SourceError(f"CompressedImage too short ({len(raw)} bytes)") from exc
     if pos + size > len(raw):
         raise SourceError(f"CompressedImage data runs past the message ({len(raw)} bytes)")
     data = memoryview(raw)[pos : pos + size]  # not copied: the caller writes it once, joined into a message
-    return data, image_format(data, fmt.decode("utf-8", "replace"))
+    return data, image_format(data, fmt)
 
 
 def compressed_image(msg: Any) -> tuple[bytes, str]:

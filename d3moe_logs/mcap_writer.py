@@ -1,4 +1,4 @@
-"""An MCAP writer that compresses chunks beside the caller.
+"""An MCAP writer that compresses and writes chunks beside the caller.
 
 ``mcap.writer.Writer`` (the mcap library's) frames every message through a dataclass and a seeking
 ``BytesIO``, and compresses each full chunk in the calling thread. For image-heavy logs the compression is
@@ -9,9 +9,9 @@ data-section CRC; ``test_chunked_writer_writes_what_the_library_writes``), but
 
 - a message record is framed with one ``struct.pack`` into a ``bytearray`` (the record layout of the MCAP
   specification: opcode, length, channel id, sequence, log time, publish time, data);
-- a full chunk is compressed and checksummed in a worker thread (zstd, lz4 and CRC32 release the GIL) while
-  the next chunk fills; chunks are written in order, at most ``max_pending`` of them wait, so memory stays
-  at a few chunks.
+- a full chunk is compressed, checksummed and written in a worker thread (zstd, lz4, CRC32 and the write
+  system call release the GIL) while the next chunk fills; chunks are written in order, at most
+  ``max_pending`` of them wait, so memory stays at a few chunks.
 
 Message index records are packed the same way; every other record is serialised by the mcap library's own
 record classes.
@@ -81,10 +81,10 @@ class _Chunk:
 
 @dataclass
 class _Pending:
-    """A full chunk whose compression runs in the worker."""
+    """A full chunk being compressed and written by the worker."""
 
     chunk: _Chunk
-    result: Future[tuple[bytes | memoryview, int]]
+    result: Future[None]
 
 
 class ChunkedWriter:
@@ -107,6 +107,7 @@ class ChunkedWriter:
         self._free: list[bytearray] = []  # buffers of written chunks, filled again (see _new_chunk)
         self._chunk = self._new_chunk()
         self._pending: deque[_Pending] = deque()
+        self._worker_failed = False
         self._pool: ThreadPoolExecutor | None = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mcap-chunk")
         self._schemas: list[Schema] = []
         self._channels: list[Channel] = []
@@ -308,18 +309,30 @@ class ChunkedWriter:
         if self._pool is None:
             raise RuntimeError("the MCAP writer is closed")
         self._write_pending(self._max_pending - 1)
-        data = memoryview(chunk.buf)[: chunk.size]
-        self._pending.append(_Pending(chunk, self._pool.submit(_compress, data, self._compression)))
+        self._pending.append(_Pending(chunk, self._pool.submit(self._compress_and_write, chunk)))
         self._chunk = self._new_chunk()
         self._chunks += 1
 
+    def _compress_and_write(self, chunk: _Chunk) -> None:
+        """The worker's job: compress a full chunk and write it with its message indexes. The one worker takes
+        the chunks in order, and the caller writes nothing else while any is pending (:meth:`_write_pending`),
+        so the file is the same as if the caller wrote them; the write's time in the kernel (most of it, for
+        uncompressed image logs) is then spent beside the caller too."""
+        if self._worker_failed:  # an earlier chunk is missing: write nothing after it
+            return
+        try:
+            compressed, crc = _compress(memoryview(chunk.buf)[: chunk.size], self._compression)
+            self._write_chunk(chunk, compressed, crc)
+            del compressed  # (for no compression, a view of the buffer)
+        except BaseException:
+            self._worker_failed = True
+            raise
+
     def _write_pending(self, keep: int) -> None:
-        """Write finished chunks, oldest first, until at most ``keep`` wait (waiting for their compression)."""
+        """Wait until at most ``keep`` full chunks are still being compressed and written, oldest first."""
         while len(self._pending) > keep:
             p = self._pending.popleft()
-            compressed, crc = p.result.result()  # re-raises what failed in the worker
-            self._write_chunk(p.chunk, compressed, crc)
-            del compressed  # (for no compression, a view of the buffer)
+            p.result.result()  # re-raises what failed in the worker
             if len(p.chunk.buf) <= _KEEP_BUFFER_BYTES:
                 self._free.append(p.chunk.buf)
 

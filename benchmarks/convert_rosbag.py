@@ -11,7 +11,9 @@ agents, images, calibration, tf, markers, style pool).
     python benchmarks/convert_rosbag.py --cameras CAM_F0     # 1 camera (~35 MB bag)
     python benchmarks/convert_rosbag.py --frames 60 --repeat 1 --image-size 640x360   # quick
 
-The bag is cached under ``--cache`` (default ``$TMPDIR/d3moe_bench_rosbag``), keyed by its options.
+The bag is cached under ``--cache`` (default ``$TMPDIR/d3moe_bench_rosbag``), keyed by its options. Our
+packages' bytecode is compiled first, as ``pip install`` compiles rosbags': an editable install run with
+``PYTHONDONTWRITEBYTECODE`` would otherwise compile our modules again at every start (~0.06 s).
 """
 
 from __future__ import annotations
@@ -39,6 +41,16 @@ def make_bag(cache: Path, *, frames: int, cameras: str, size: str) -> Path:
     return bag
 
 
+def compile_our_packages() -> None:
+    import compileall
+
+    import d3moe_converters
+    import d3moe_logs
+
+    for pkg in (d3moe_logs, d3moe_converters):
+        compileall.compile_dir(str(Path(pkg.__file__).parent), quiet=1)
+
+
 def timed(cmd: list[str]) -> float:
     t0 = time.perf_counter()
     res = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
@@ -59,6 +71,7 @@ def main() -> None:
     if shutil.which("rosbags-convert") is None:
         raise SystemExit("rosbags-convert not found (pip install rosbags)")
     bag = make_bag(args.cache, frames=args.frames, cameras=args.cameras, size=args.image_size)
+    compile_our_packages()
     mb = bag.stat().st_size / 1e6
     work = Path(tempfile.mkdtemp(prefix="bench_rosbag_"))
     ours = [sys.executable, "-m", "d3moe_logs.cli.main", "convert", "rosbag", str(bag)]

@@ -399,11 +399,21 @@ def test_degenerate_bags_fail_with_one_line(tmp_path: Path, name: str, words: st
     assert not out.exists()
 
 
-@pytest.mark.parametrize("style_pool", [False, True])
-def test_writer_process_and_in_process_write_the_same_log(bags: dict[str, Path], tmp_path: Path, style_pool: bool) -> None:
+@pytest.mark.parametrize(("style_pool", "variant", "read_ahead"), [
+    (False, "ros2_sqlite3", None), (True, "ros2_sqlite3", None), (False, "ros1", 1), (False, "ros2_mcap", 100_000),
+])  # fmt: skip
+def test_writer_process_and_in_process_write_the_same_log(
+    bags: dict[str, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch, style_pool: bool, variant: str, read_ahead: int | None
+) -> None:
+    """The forked copier reads ahead while pass 1 runs (all of a small bag, or up to its cap: one message, or
+    ~100 kB) and then copies; the file has what one process writes."""
+    from d3moe_converters.rosbag import convert as conv
+
+    if read_ahead is not None:
+        monkeypatch.setattr(conv, "READ_AHEAD_BYTES", read_ahead)  # (the forked child inherits it)
     a, b = tmp_path / "forked.mcap", tmp_path / "local.mcap"
-    ra = convert_rosbag([bags["ros2_sqlite3"]], a, options=RosbagOptions(style_pool=style_pool, writer_process=True, workers=2))
-    rb = convert_rosbag([bags["ros2_sqlite3"]], b, options=RosbagOptions(style_pool=style_pool, writer_process=False, workers=2))
+    ra = convert_rosbag([bags[variant]], a, options=RosbagOptions(style_pool=style_pool, writer_process=True, workers=2))
+    rb = convert_rosbag([bags[variant]], b, options=RosbagOptions(style_pool=style_pool, writer_process=False, workers=2))
 
     def content(path: Path) -> tuple[list[tuple[str, int, bytes]], dict[str, dict[str, str]]]:
         with open(path, "rb") as f:
@@ -415,6 +425,18 @@ def test_writer_process_and_in_process_write_the_same_log(bags: dict[str, Path],
     assert content(a) == content(b)
     assert (ra.style_pools > 0) == style_pool and ra.style_pools == rb.style_pools and ra.notes == rb.notes
     assert ra.agent_keyframes == rb.agent_keyframes == ra.keyframes > 0
+
+
+def test_a_failing_pass_1_stops_the_forked_copier(bags: dict[str, Path], tmp_path: Path) -> None:
+    """The copier is forked before pass 1: when pass 1 fails, it stops too, leaving no file and no process."""
+    import multiprocessing as mp
+
+    from d3moe_logs.errors import D3moeError
+
+    out = tmp_path / "none.mcap"
+    with pytest.raises(D3moeError, match="/no/such/odom"):
+        convert_rosbag([bags["ros1"]], out, options=RosbagOptions(odometry="/no/such/odom", writer_process=True))
+    assert not out.exists() and not list(tmp_path.glob(".*partial")) and not mp.active_children()
 
 
 def test_an_error_in_the_writing_child_reaches_the_caller(bags: dict[str, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

@@ -702,16 +702,9 @@ def write_log(
     *,
     t0: float | None = None,
 ) -> None:
-    """Pass 2: the keyframe states (:func:`keyframe_states`), their style pools, and the copy (:func:`_copy`).
-
-    With ``opts.writer_process`` (where ``fork`` exists) the copy runs in a forked child that reads the bag and
-    writes the file, while this process derives the states and pools and sends each keyframe's messages
-    (:mod:`~d3moe_converters.rosbag.recording`); otherwise all of it runs here. The file is the same.
-    """
+    """Pass 2 in this process: the keyframe states (:func:`keyframe_states`), their style pools, and the copy
+    (:func:`_copy`). :class:`_ForkedCopy` does the same in two processes; the file is the same."""
     t0 = time.perf_counter() if t0 is None else t0
-    if opts.writer_process and fork_available():
-        _write_forked(src, plan, output, opts, report, progress, t0)
-        return
     with LogWriter(output, metadata=plan.metadata, compression=opts.compression) as w:
         states = list(keyframe_states(src, plan, report))
         # started once the writer is open (no thread of its own runs yet); the pools of later keyframes are
@@ -745,37 +738,48 @@ class _Stopped(Exception):
 
 
 _ERRORS: dict[str, type[D3moeError]] = {e.__name__: e for e in (SourceError, ConfigError, D3moeError)}
+# what the copying child reads ahead, at most, while pass 1 runs in the parent: on the benchmark bag (209 MB,
+# benchmarks/convert_rosbag.py) pass 1 lasts about as long as reading 80 % of it; the cap bounds the memory
+READ_AHEAD_BYTES = 192 * 1024 * 1024
 
 
-def _write_forked(
-    src: RosbagSource, plan: Plan, output: Path, opts: RosbagOptions, report: RosbagReport, progress: Progress | None, t0: float
-) -> None:
-    """:func:`write_log` in two processes: a forked child copies the bag into the file (it uses ``src``, which
-    this process leaves alone until the child is done); this one makes the keyframes' own messages."""
-    ctx = mp.get_context("fork")
-    conn, child_end = ctx.Pipe()
-    proc = ctx.Process(target=_copy_in_child, args=(child_end, conn, src, plan, output, opts, report, progress, t0))
-    proc.start()
-    child_end.close()
+class _ForkedCopy:
+    """Pass 2 in two processes (``RosbagOptions.writer_process``, where ``fork`` exists).
 
-    def child_failed() -> D3moeError:
-        proc.join(10)
+    The child is forked before the bag is opened here: it opens the bag itself (readers are not shared across
+    processes), reads ahead while this process runs pass 1 (:func:`_read_ahead`), then, given the plan, copies
+    the bag into the file (:func:`_copy`). This process derives the keyframe states and pools and sends each
+    keyframe's messages as the operations a :class:`RecordingSink` recorded, which the child replays at the
+    keyframe's place (:mod:`~d3moe_converters.rosbag.recording`). Image bytes never cross the pipe."""
+
+    def __init__(self, paths: Sequence[Path], output: Path, opts: RosbagOptions, progress: Progress | None, t0: float) -> None:
+        ctx = mp.get_context("fork")
+        self.output = output
+        self.conn, child_end = ctx.Pipe()
+        self.proc = ctx.Process(target=_copy_in_child, args=(child_end, self.conn, list(paths), output, opts, progress, t0))
+        self.proc.start()
+        child_end.close()
+
+    def _failed(self) -> D3moeError:
+        self.proc.join(10)
         try:
-            if conn.poll(0):
-                reply = conn.recv()
+            if self.conn.poll(0):
+                reply = self.conn.recv()
                 if reply[0] == "ERR":
                     return _ERRORS.get(reply[1], D3moeError)(reply[2])
         except (OSError, EOFError):
             pass
-        return D3moeError(f"{output}: writing failed (the writer process stopped, exit code {proc.exitcode})")
+        return D3moeError(f"{self.output}: writing failed (the writer process stopped, exit code {self.proc.exitcode})")
 
-    def send(msg: tuple[Any, ...]) -> None:
+    def _send(self, msg: tuple[Any, ...]) -> None:
         try:
-            conn.send(msg)
+            self.conn.send(msg)
         except OSError:
-            raise child_failed() from None
+            raise self._failed() from None
 
-    try:
+    def finish(self, src: RosbagSource, plan: Plan, opts: RosbagOptions, report: RosbagReport) -> None:
+        """Hand the child the plan, make and send every keyframe's messages, and take the child's report."""
+        self._send(("PLAN", replace(plan, inputs=None), report))  # (the child needs none of pass 1's records)
         mine = RosbagReport(bags=[])  # what the states add to the report: notes, agent keyframes
         states: Iterable[KeyframeState] = keyframe_states(src, plan, mine)
         if plan.style_pool:  # the pools need every state first; otherwise each is sent as soon as it is made
@@ -785,65 +789,100 @@ def _write_forked(
             for i, (kf, state) in enumerate(zip(plan.keyframes, states, strict=True)):
                 pool = pools.get(i) if pools is not None else None
                 _write_state(rec, plan, kf, state, pool)
-                send(("K", rec.take(), pool is not None))
-        send(("END", mine.notes, mine.agent_keyframes))
+                self._send(("K", rec.take(), pool is not None))
+        self._send(("END", mine.notes, mine.agent_keyframes))
         try:
-            reply = conn.recv()
+            reply = self.conn.recv()
         except (OSError, EOFError):
-            raise child_failed() from None
+            raise self._failed() from None
         if reply[0] != "OK":
             raise _ERRORS.get(reply[1], D3moeError)(reply[2])
-        proc.join()
-    except BaseException:
+        self.proc.join()
+        for k, v in reply[1].items():
+            setattr(report, k, v)
+
+    def stop(self) -> None:
+        """Tell the child to stop (it leaves no file) and wait for it."""
         try:
-            conn.send(("STOP",))
+            self.conn.send(("STOP",))
         except OSError:
             pass
-        proc.join(10)
-        if proc.is_alive():
-            proc.terminate()
-            proc.join()
-        raise
-    finally:
-        conn.close()
-    for k, v in reply[1].items():
-        setattr(report, k, v)
+        self.proc.join(10)
+        if self.proc.is_alive():
+            self.proc.terminate()
+            self.proc.join()
+
+    def close(self) -> None:
+        self.conn.close()
 
 
 def _copy_in_child(
-    conn: Any, parent_end: Any, src: RosbagSource, plan: Plan, output: Path, opts: RosbagOptions,
-    report: RosbagReport, progress: Progress | None, t0: float,
-) -> None:  # fmt: skip
-    """The forked child of :func:`_write_forked`: copy and write, replaying each keyframe's messages as the
-    parent sends them; the report goes back to the parent, an error as ``("ERR", class name, message)``."""
+    conn: Any, parent_end: Any, paths: list[Path], output: Path, opts: RosbagOptions, progress: Progress | None, t0: float
+) -> None:
+    """The forked child of :class:`_ForkedCopy`: open the bag, read ahead until the plan comes, then copy and
+    write, replaying each keyframe's messages as the parent sends them; the report goes back to the parent,
+    an error as ``("ERR", class name, message)``."""
     parent_end.close()  # so that the parent's exit reads as end-of-file here
-    n_notes = len(report.notes)
     try:
-        with LogWriter(output, metadata=plan.metadata, compression=opts.compression) as w:
-            replay = Replayer(w)
-
-            def write_state(i: int) -> bool:
-                msg = conn.recv()
-                if msg[0] != "K":
-                    raise _Stopped
-                replay.apply(msg[1])
-                return bool(msg[2])
-
-            _copy(src, plan, w, opts, report, progress, write_state)
-            msg = conn.recv()
-            if msg[0] != "END":
+        with RosbagSource(paths) as src:
+            ahead, msg = _read_ahead(src, opts, conn)
+            if msg[0] != "PLAN":
                 raise _Stopped
-            report.notes[n_notes:n_notes] = msg[1]  # where a single process puts them
-            report.agent_keyframes = msg[2]
-            _finish(w, report, t0)
+            plan, report = msg[1], msg[2]
+            n_notes = len(report.notes)
+            if ahead is not None and plan.window != (None, None):  # (never: read ahead only without a window)
+                ahead = None
+            with LogWriter(output, metadata=plan.metadata, compression=opts.compression) as w:
+                replay = Replayer(w)
+
+                def write_state(i: int) -> bool:
+                    msg = conn.recv()
+                    if msg[0] != "K":
+                        raise _Stopped
+                    replay.apply(msg[1])
+                    return bool(msg[2])
+
+                _copy(src, plan, w, opts, report, progress, write_state, ahead)
+                msg = conn.recv()
+                if msg[0] != "END":
+                    raise _Stopped
+                report.notes[n_notes:n_notes] = msg[1]  # where a single process puts them
+                report.agent_keyframes = msg[2]
+                _finish(w, report, t0)
         conn.send(("OK", asdict(report)))
     except (_Stopped, EOFError, KeyboardInterrupt):
         pass  # the parent stops too and says why; the writer left no file
-    except BaseException as exc:
+    except BaseException as exc:  # a D3moeError says what is wrong; anything else is ours, so name it
+        text = str(exc) if isinstance(exc, D3moeError) else f"the writer process failed: {type(exc).__name__}: {exc}"
         try:
-            conn.send(("ERR", type(exc).__name__, str(exc)))
+            conn.send(("ERR", type(exc).__name__, text))
         except OSError:
             pass
+
+
+def _read_ahead(src: RosbagSource, opts: RosbagOptions, conn: Any) -> tuple[Iterator[tuple[Any, int, bytes]] | None, tuple[Any, ...]]:
+    """(the message stream :func:`_copy` goes on with, the parent's first message): what is read of the bag's
+    messages (at most ``READ_AHEAD_BYTES``) before the parent's plan comes, then the rest.
+
+    Only for a whole recording copied with its pass-through (every message in log-time order, the stream
+    ``_copy`` reads); otherwise nothing is read ahead (None)."""
+    if not opts.passthrough or opts.start_s is not None or opts.end_s is not None:
+        return None, conn.recv()
+    stream = src.messages()
+    got: deque[tuple[Any, int, bytes]] = deque()
+    size = 0
+    for item in stream:
+        got.append(item)
+        size += len(item[2])
+        if size >= READ_AHEAD_BYTES or (len(got) % 32 == 0 and conn.poll()):
+            break
+
+    def drain() -> Iterator[tuple[Any, int, bytes]]:  # (each message let go of once copied)
+        while got:
+            yield got.popleft()
+        yield from stream
+
+    return drain(), conn.recv()
 
 
 def _copy(
@@ -854,9 +893,11 @@ def _copy(
     report: RosbagReport,
     progress: Progress | None,
     write_state: StateWriter,
+    ahead: Iterator[tuple[Any, int, bytes]] | None = None,
 ) -> None:
     """Stream every message, writing the pass-through and the keyframes interleaved in log-time order; a
-    keyframe is written (``write_state``, then its calibrations and images) once its images have been read."""
+    keyframe is written (``write_state``, then its calibrations and images) once its images have been read.
+    ``ahead``: the stream of every message (no window), started already (:func:`_read_ahead`)."""
     lo, hi = plan.window
     needed: dict[tuple[str, int, int], list[tuple[KeyframePlan, str]]] = {}
     for kf in plan.keyframes:
@@ -918,7 +959,7 @@ def _copy(
     total = (src.message_count if conns is None else sum(c.msgcount for c in conns))
     last_dup: dict[str, tuple[int, int]] = {}
     count = 0
-    stream = src.messages(conns, start_ns=lo, stop_ns=hi) if conns is None or conns else iter(())
+    stream = ahead if ahead is not None else src.messages(conns, start_ns=lo, stop_ns=hi) if conns is None or conns else iter(())
     for conn, t, raw in stream:
         count += 1
         report.messages_in += 1
@@ -975,14 +1016,28 @@ def convert_rosbag(
     t0 = time.perf_counter()
     out = Path(output)
     report = RosbagReport(bags=[str(b) for b in bags])
-    with RosbagSource(bags) as src:
-        report.ros_version = src.ros_version
-        if src.read_storage_directly:
-            report.notes.append("metadata.yaml disagrees with its storage files (old rosbag2 QoS); read the storage directly")
-        if src.message_count == 0:
-            raise SourceError(f"{src.where}: the bag has no messages; nothing to convert")
-        plan = plan_conversion(src, opts, report, progress)
-        write_log(src, plan, out, opts, report, progress, t0=t0)
+    source = RosbagSource(bags)  # (checks the paths; opened below)
+    # the copier is forked before the bag is opened here: it opens it itself and reads ahead during pass 1
+    copier = _ForkedCopy(source.paths, out, opts, progress, t0) if opts.writer_process and fork_available() else None
+    try:
+        with source as src:
+            report.ros_version = src.ros_version
+            if src.read_storage_directly:
+                report.notes.append("metadata.yaml disagrees with its storage files (old rosbag2 QoS); read the storage directly")
+            if src.message_count == 0:
+                raise SourceError(f"{src.where}: the bag has no messages; nothing to convert")
+            plan = plan_conversion(src, opts, report, progress)
+            if copier is not None:
+                copier.finish(src, plan, opts, report)
+            else:
+                write_log(src, plan, out, opts, report, progress, t0=t0)
+    except BaseException:
+        if copier is not None:
+            copier.stop()
+        raise
+    finally:
+        if copier is not None:
+            copier.close()
     report.output = str(out)
     report.bytes_out = out.stat().st_size
     report.seconds = time.perf_counter() - t0

@@ -52,13 +52,13 @@ _SLACK = 256 * 1024  # beyond the chunk size, so a chunk's last message rarely n
 _KEEP_BUFFER_BYTES = 64 * 1024 * 1024  # a buffer grown past this (one huge message) is not kept
 
 
-def _compress(data: memoryview, compression: str) -> tuple[bytes | memoryview, int]:
+def _compress(data: memoryview, compression: str, zstd_level: int = 3) -> tuple[bytes | memoryview, int]:
     """(compressed bytes, CRC32 of the uncompressed bytes): the worker thread's job."""
     crc = zlib.crc32(data)
     if compression == "zstd":
         import zstandard
 
-        return zstandard.compress(data), crc
+        return zstandard.compress(data, zstd_level), crc
     if compression == "lz4":
         import lz4.frame  # type: ignore[import-not-found, unused-ignore]
 
@@ -92,13 +92,21 @@ class ChunkedWriter:
 
     The calls and their meaning are those of ``mcap.writer.Writer`` (ids are 1, 2, ... in registration order).
     ``finish`` does not close the stream. Call ``close`` (or ``finish``) to stop the worker thread.
+    ``zstd_level``: 3 is the library's (python-zstandard's default).
     """
 
     def __init__(
-        self, stream: IO[bytes], *, chunk_size: int = 1024 * 1024, compression: str = "zstd", max_pending: int = 2
+        self,
+        stream: IO[bytes],
+        *,
+        chunk_size: int = 1024 * 1024,
+        compression: str = "zstd",
+        max_pending: int = 2,
+        zstd_level: int = 3,
     ) -> None:
         if compression not in COMPRESSIONS:
             raise ValueError(f"compression must be one of {COMPRESSIONS}, got {compression!r}")
+        self._zstd_level = zstd_level
         self._stream = stream
         self._pos = stream.tell() if stream.seekable() else 0
         self._chunk_size = chunk_size
@@ -321,7 +329,7 @@ class ChunkedWriter:
         if self._worker_failed:  # an earlier chunk is missing: write nothing after it
             return
         try:
-            compressed, crc = _compress(memoryview(chunk.buf)[: chunk.size], self._compression)
+            compressed, crc = _compress(memoryview(chunk.buf)[: chunk.size], self._compression, self._zstd_level)
             self._write_chunk(chunk, compressed, crc)
             del compressed  # (for no compression, a view of the buffer)
         except BaseException:

@@ -27,6 +27,10 @@ from d3moe_logs.records import encode
 from d3moe_logs.schemas import JSON_SCHEMAS, schema_bytes
 
 PROFILE = ""  # not a ROS profile: our own channels are protobuf + JSON
+# zstd level of our logs' chunks. Image bytes dominate them; on the benchmark bag's messages (camera JPEGs,
+# benchmarks/convert_rosbag.py) level 1 compresses at 443 MB/s to 2.04:1 where the library's level 3 takes
+# 195 MB/s for 2.35:1, and camera JPEGs barely compress at any level, so the time is worth more than the bytes
+ZSTD_LEVEL = 1
 
 
 class MessageSink:
@@ -149,7 +153,9 @@ class LogWriter(MessageSink):
             self._stream = os.fdopen(fd, "wb")
         else:
             self._stream = self._target
-        self._writer = ChunkedWriter(self._stream, chunk_size=self._chunk_size, compression=self._compression)
+        self._writer = ChunkedWriter(
+            self._stream, chunk_size=self._chunk_size, compression=self._compression, zstd_level=ZSTD_LEVEL
+        )
         self._writer.start(profile=self._profile, library="d3moe-logs")
         if self._metadata is not None:
             self._writer.add_metadata(METADATA_NAME, self._metadata.to_record())

@@ -99,7 +99,7 @@ def test_chunked_writer_output_reads_back_with_crcs() -> None:
 
 
 def test_a_failure_in_the_worker_reaches_the_caller(monkeypatch: pytest.MonkeyPatch) -> None:
-    def broken(data: bytearray, compression: str) -> tuple[bytes, int]:
+    def broken(data: bytearray, compression: str, zstd_level: int = 3) -> tuple[bytes, int]:
         raise MemoryError("compressor out of memory")
 
     monkeypatch.setattr("d3moe_logs.mcap_writer._compress", broken)

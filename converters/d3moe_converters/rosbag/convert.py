@@ -6,9 +6,10 @@ source image each camera shows, its calibration. Each keyframe's state (ego stat
 and style pool are derived from pass 1's records while pass 2 streams the whole recording once more and
 writes, in log-time order, every source message unchanged under its own topic (pass-through) with the
 ``/d3moe/*`` keyframes between them. With ``writer_process`` (Linux) pass 2's copy runs in a forked child
-and the states, pools and keyframe messages in this process, beside it. Memory holds pass 1's small records
-and, in pass 2, only the messages of the few hundred milliseconds between a keyframe's time and the arrival
-of its last image.
+(forked before pass 1: it opens the bag itself and reads ahead while pass 1 runs here) and the states, pools
+and keyframe messages in this process, beside it. Memory holds pass 1's small records, the child's read-ahead
+(at most ``READ_AHEAD_BYTES``, let go of as it is copied) and, in pass 2, only the messages of the few
+hundred milliseconds between a keyframe's time and the arrival of its last image.
 
 Time: keyframes, poses and calibration use the messages' header stamps when every source used has stamps
 that agree with the bag's log times within a second (the time the data describe); otherwise the bag's

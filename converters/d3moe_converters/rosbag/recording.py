@@ -1,7 +1,7 @@
 """Keyframe messages made in one process and written in another: a ``MessageSink`` that records, and its replay.
 
-With ``RosbagOptions.writer_process``, pass 2 of the ROS converter runs in a forked child that reads the bag
-again, copies every message and writes the file, while the parent makes each keyframe's own messages (ego
+With ``RosbagOptions.writer_process``, pass 2 of the ROS converter runs in a forked child that opens the bag
+itself, copies every message and writes the file, while the parent makes each keyframe's own messages (ego
 state, agents, tf, markers, style pool) and sends them over a pipe as the operations a
 :class:`RecordingSink` recorded. The child's :class:`Replayer` applies them to its ``LogWriter`` at the
 keyframe's place in the stream. Schemas and channels are registered in the order a single process would

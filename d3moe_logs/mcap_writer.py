@@ -10,8 +10,9 @@ data-section CRC; ``test_chunked_writer_writes_what_the_library_writes``), but
 - a message record is framed with one ``struct.pack`` into a ``bytearray`` (the record layout of the MCAP
   specification: opcode, length, channel id, sequence, log time, publish time, data);
 - a full chunk is compressed, checksummed and written in a worker thread (zstd, lz4, CRC32 and the write
-  system call release the GIL) while the next chunk fills; chunks are written in order, at most
-  ``max_pending`` of them wait, so memory stays at a few chunks.
+  system call release the GIL) while the next chunk fills; with ``threads`` > 1 several chunks are
+  compressed at once, and written in order; at most ``max_pending`` of them wait, so memory stays at a few
+  chunks.
 
 Message index records are packed the same way; every other record is serialised by the mcap library's own
 record classes.
@@ -20,6 +21,7 @@ record classes.
 from __future__ import annotations
 
 import struct
+import threading
 import zlib
 from collections import defaultdict, deque
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -92,7 +94,8 @@ class ChunkedWriter:
 
     The calls and their meaning are those of ``mcap.writer.Writer`` (ids are 1, 2, ... in registration order).
     ``finish`` does not close the stream. Call ``close`` (or ``finish``) to stop the worker thread.
-    ``zstd_level``: 3 is the library's (python-zstandard's default).
+    ``zstd_level``: 3 is the library's (python-zstandard's default). ``threads``: worker threads that compress
+    chunks (each then waits its turn to write); ``max_pending`` is at least as many.
     """
 
     def __init__(
@@ -103,10 +106,13 @@ class ChunkedWriter:
         compression: str = "zstd",
         max_pending: int = 2,
         zstd_level: int = 3,
+        threads: int = 1,
     ) -> None:
         if compression not in COMPRESSIONS:
             raise ValueError(f"compression must be one of {COMPRESSIONS}, got {compression!r}")
         self._zstd_level = zstd_level
+        threads = max(1, threads)
+        max_pending = max(max_pending, threads)
         self._stream = stream
         self._pos = stream.tell() if stream.seekable() else 0
         self._chunk_size = chunk_size
@@ -116,7 +122,10 @@ class ChunkedWriter:
         self._chunk = self._new_chunk()
         self._pending: deque[_Pending] = deque()
         self._worker_failed = False
-        self._pool: ThreadPoolExecutor | None = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mcap-chunk")
+        self._pool: ThreadPoolExecutor | None = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="mcap-chunk")
+        self._turn = threading.Condition()  # chunks are written in the order they were sealed
+        self._sealed = 0
+        self._next_to_write = 0
         self._schemas: list[Schema] = []
         self._channels: list[Channel] = []
         self._chunk_indexes: list[ChunkIndex] = []
@@ -317,24 +326,34 @@ class ChunkedWriter:
         if self._pool is None:
             raise RuntimeError("the MCAP writer is closed")
         self._write_pending(self._max_pending - 1)
-        self._pending.append(_Pending(chunk, self._pool.submit(self._compress_and_write, chunk)))
+        self._pending.append(_Pending(chunk, self._pool.submit(self._compress_and_write, chunk, self._sealed)))
+        self._sealed += 1
         self._chunk = self._new_chunk()
         self._chunks += 1
 
-    def _compress_and_write(self, chunk: _Chunk) -> None:
-        """The worker's job: compress a full chunk and write it with its message indexes. The one worker takes
-        the chunks in order, and the caller writes nothing else while any is pending (:meth:`_write_pending`),
-        so the file is the same as if the caller wrote them; the write's time in the kernel (most of it, for
-        uncompressed image logs) is then spent beside the caller too."""
-        if self._worker_failed:  # an earlier chunk is missing: write nothing after it
-            return
+    def _compress_and_write(self, chunk: _Chunk, seq: int) -> None:
+        """A worker's job: compress the ``seq``-th full chunk, then, when every earlier one is written, write it
+        with its message indexes. The caller writes nothing else while any chunk is pending
+        (:meth:`_write_pending`), so the file is the same as if the caller wrote them; the write's time in the
+        kernel (most of it, for uncompressed image logs) is spent beside the caller too. Once a chunk fails,
+        none after it is written."""
         try:
-            compressed, crc = _compress(memoryview(chunk.buf)[: chunk.size], self._compression, self._zstd_level)
-            self._write_chunk(chunk, compressed, crc)
-            del compressed  # (for no compression, a view of the buffer)
+            if not self._worker_failed:
+                compressed, crc = _compress(memoryview(chunk.buf)[: chunk.size], self._compression, self._zstd_level)
+            with self._turn:
+                while self._next_to_write != seq and not self._worker_failed:
+                    self._turn.wait()
+            if not self._worker_failed:
+                self._write_chunk(chunk, compressed, crc)
+                del compressed  # (for no compression, a view of the buffer)
         except BaseException:
             self._worker_failed = True
             raise
+        finally:
+            with self._turn:
+                if self._next_to_write == seq:
+                    self._next_to_write = seq + 1
+                self._turn.notify_all()
 
     def _write_pending(self, keep: int) -> None:
         """Wait until at most ``keep`` full chunks are still being compressed and written, oldest first."""

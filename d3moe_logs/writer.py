@@ -31,6 +31,7 @@ PROFILE = ""  # not a ROS profile: our own channels are protobuf + JSON
 # benchmarks/convert_rosbag.py) level 1 compresses at 443 MB/s to 2.04:1 where the library's level 3 takes
 # 195 MB/s for 2.35:1, and camera JPEGs barely compress at any level, so the time is worth more than the bytes
 ZSTD_LEVEL = 1
+COMPRESS_THREADS = 2  # compressed chunks are compressed two at a time (beside the caller: three cores busy)
 
 
 class MessageSink:
@@ -154,7 +155,11 @@ class LogWriter(MessageSink):
         else:
             self._stream = self._target
         self._writer = ChunkedWriter(
-            self._stream, chunk_size=self._chunk_size, compression=self._compression, zstd_level=ZSTD_LEVEL
+            self._stream,
+            chunk_size=self._chunk_size,
+            compression=self._compression,
+            zstd_level=ZSTD_LEVEL,
+            threads=COMPRESS_THREADS if self._compression else 1,
         )
         self._writer.start(profile=self._profile, library="d3moe-logs")
         if self._metadata is not None:

@@ -54,9 +54,9 @@ def _with_library(calls: list[tuple[Any, ...]], chunk_size: int, compression: Co
     return out.getvalue()
 
 
-def _with_ours(calls: list[tuple[Any, ...]], chunk_size: int, compression: str, max_pending: int) -> bytes:
+def _with_ours(calls: list[tuple[Any, ...]], chunk_size: int, compression: str, max_pending: int, threads: int = 1) -> bytes:
     out = io.BytesIO()
-    w = ChunkedWriter(out, chunk_size=chunk_size, compression=compression, max_pending=max_pending)
+    w = ChunkedWriter(out, chunk_size=chunk_size, compression=compression, max_pending=max_pending, threads=threads)
     w.start(profile="p", library="test")
     for c in calls:
         if c[0] == "message":
@@ -78,11 +78,15 @@ def _with_ours(calls: list[tuple[Any, ...]], chunk_size: int, compression: str, 
     [("zstd", CompressionType.ZSTD), ("lz4", CompressionType.LZ4), ("", CompressionType.NONE)],
 )
 @pytest.mark.parametrize("chunk_size", [1, 6000, 1 << 20])
-def test_chunked_writer_writes_what_the_library_writes(compression: str, library_compression: CompressionType, chunk_size: int) -> None:
+@pytest.mark.parametrize("threads", [1, 3])
+def test_chunked_writer_writes_what_the_library_writes(
+    compression: str, library_compression: CompressionType, chunk_size: int, threads: int
+) -> None:
+    """Whatever the worker threads (three compress at once and write in turn), the library's bytes."""
     for seed in range(3):
         calls = _calls(seed)
         want = _with_library(calls, chunk_size, library_compression)
-        got = _with_ours(calls, chunk_size, compression, max_pending=1 + seed)
+        got = _with_ours(calls, chunk_size, compression, max_pending=1 + seed, threads=threads)
         assert got == want, f"seed {seed}: {len(got)} bytes against {len(want)}"
 
 
@@ -110,5 +114,17 @@ def test_a_failure_in_the_worker_reaches_the_caller(monkeypatch: pytest.MonkeyPa
     with pytest.raises(MemoryError, match="out of memory"):
         w.add_message(cid, 2, b"{}" * 20, 2)  # the next full chunk waits for the first
     w.close()
+    # with several workers, the chunks after a failed one are not written, and nothing waits for ever
+    out = io.BytesIO()
+    w = ChunkedWriter(out, chunk_size=10, compression="zstd", threads=3)
+    w.start()
+    cid = w.register_channel("/t", "json", w.register_schema("s", "jsonschema", b""))
+    head = out.tell()
+    with pytest.raises(MemoryError, match="out of memory"):
+        for t in range(20):
+            w.add_message(cid, t, b"{}" * 20, t)
+        w.finish()
+    w.close()
+    assert out.tell() == head
     with pytest.raises(ValueError, match="compression"):
         ChunkedWriter(io.BytesIO(), compression="gzip")

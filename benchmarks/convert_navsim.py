@@ -8,7 +8,7 @@ fresh process, alternately, ``--repeat`` times (best time of each kept):
 - ``ours + style pool``: the same with ``style_pool=True`` (the paper's offline style augmentation), the pools
   computed by one worker process per CPU (at most 8) while the log is written, as ``d3moe-logs convert`` does;
 - ``plain mcap copy``: the same JPEG files read from disk and written with ``mcap.writer.Writer`` -- one
-  channel per camera, 4 MiB zstd chunks like ours, nothing else.
+  channel per camera, 4 MiB zstd chunks like ours (at the library's level 3; ours are level 1), nothing else.
 
 Times are taken inside each process around the conversion (interpreter start-up left out); MB/s are of
 image bytes. The peak RSS is the process's ``VmHWM`` (high-water mark of resident memory). Prints one table

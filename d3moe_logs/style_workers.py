@@ -16,7 +16,7 @@ from collections.abc import Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
 from types import TracebackType
 
-from d3moe_logs.contract import TRAJ_STEPS
+from d3moe_logs.contract import TRAJ_STEPS, Style
 from d3moe_logs.maps import MapData
 from d3moe_logs.records import Agents, EgoState, StylePool
 
@@ -109,3 +109,31 @@ class StylePoolWorkers:
 
     def all(self) -> list[StylePool | None]:
         return [self.get(i) for i in range(sum(b - a for a, b in self._bounds))]
+
+
+class ComfortTally:
+    """How many kept style trajectories fail the comfort bounds, for one note per log (a converter's report)
+    rather than a warning per keyframe. A pool keeps such a trajectory only when even the mildest fallback
+    fails them, which mostly says that the logged motion itself does (jerky odometry, a toy robot)."""
+
+    def __init__(self) -> None:
+        self.pools = 0
+        self.failing = {style: 0 for style in Style}
+
+    def add(self, pool: StylePool | None) -> None:
+        if pool is None:
+            return
+        self.pools += 1
+        for traj in pool.trajectories:
+            if traj.scores.get("c") == 0.0:  # (the comfort subscore)
+                self.failing[traj.style] += 1
+
+    def note(self) -> str | None:
+        agg, normal, con = (self.failing[s] for s in (Style.AGGRESSIVE, Style.NORMAL, Style.CONSERVATIVE))
+        if not (agg or con):
+            return None
+        return (
+            f"style pool: even the mildest candidate fails the comfort bounds (kept, with its scores) for "
+            f"aggressive in {agg} and conservative in {con} of {self.pools} keyframes; the logged drive fails "
+            f"them in {normal}"
+        )

@@ -861,7 +861,7 @@ def _keep(kf: _Keyframe, pool: list[_Candidate], poses: np.ndarray, result: Scor
             pool[agg_idx].params["scale"],
         )
         if not len(fb_ok):
-            log.warning("style pool %s: even the mildest aggressive fallback fails comfort", token)
+            log.info("style pool %s: even the mildest aggressive fallback fails comfort", token)  # (ComfortTally)
 
     # conservative: the first cascade stage with a clean comfortable candidate
     con_idx = -1
@@ -881,7 +881,7 @@ def _keep(kf: _Keyframe, pool: list[_Candidate], poses: np.ndarray, result: Scor
             con_idx = int(fb_ok[0]) if len(fb_ok) else int(fb[-1])
             log.info("style pool %s: no conservative candidate is comfortable; fallback", token)
             if not len(fb_ok):
-                log.warning("style pool %s: even the mildest conservative fallback fails comfort", token)
+                log.info("style pool %s: even the mildest conservative fallback fails comfort", token)
 
     trajectories = (
         _to_style_trajectory(pool[agg_idx], result.as_dict(agg_idx), features[agg_idx]),

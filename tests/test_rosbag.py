@@ -513,3 +513,23 @@ def test_style_pools_in_parallel_equal_one_call(tmp_path: Path) -> None:
             pools.append([None if k.style_pool is None else k.style_pool.to_dict() for k in r.iter_keyframes(images=False)])
     assert reps[0].style_pools == reps[1].style_pools == 26 - 8
     assert pools[0] == pools[1]
+
+
+def test_turtlesim_style_pools_say_once_that_the_motion_fails_comfort(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """The turtle's motion fails NAVSIM's comfort bounds: one note in the report, not a warning per keyframe;
+    the counts are those of the written pools."""
+    import logging
+
+    from d3moe_logs.reader import LogReader
+
+    out = tmp_path / "turtle.mcap"
+    with caplog.at_level(logging.WARNING):
+        rep = convert_rosbag([FOREIGN / "ros1_turtlesim_example.bag"], out, options=RosbagOptions(tf=("world", "turtle1"), writer_process=False))
+    assert not [r for r in caplog.records if "comfort" in r.getMessage()]
+    with LogReader(out) as reader:
+        pools = [p for kf in reader.iter_keyframes(images=False) if (p := kf.style_pool) is not None]
+    failing = [sum(t.scores.get("c") == 0.0 for t in (p.trajectories[k] for p in pools)) for k in range(3)]
+    assert failing[0] > 0 and len(pools) == rep.style_pools
+    note = next(n for n in rep.notes if n.startswith("style pool: even the mildest"))
+    assert f"aggressive in {failing[0]} and conservative in {failing[2]} of {len(pools)} keyframes" in note
+    assert note.endswith(f"the logged drive fails them in {failing[1]}")

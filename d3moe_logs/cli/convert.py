@@ -79,6 +79,8 @@ def convert_navsim_cmd(
             click.echo(f"  {r.missing_images} sensor files missing or unreadable, e.g. {', '.join(r.missing_examples[:3])}")
         if r.frame_gaps:
             click.echo(f"  {r.frame_gaps} timestamp gaps kept as they are")
+        for note in r.notes:
+            click.echo(f"  note: {note}")
 
     try:
         convert_navsim(

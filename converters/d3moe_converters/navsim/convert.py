@@ -25,7 +25,7 @@ from d3moe_logs.errors import D3moeError
 from d3moe_logs.logbuild import ContractFrame, image_size, log_extent, write_frame, write_map
 from d3moe_logs.maps import MapData, load_map
 from d3moe_logs.metadata import LogMetadata
-from d3moe_logs.style_workers import StylePoolWorkers, default_workers
+from d3moe_logs.style_workers import ComfortTally, StylePoolWorkers, default_workers
 from d3moe_logs.writer import LogWriter
 
 log = logging.getLogger(__name__)
@@ -45,6 +45,7 @@ class ConvertReport:
     has_agents: bool = False
     has_map: bool = False
     frame_gaps: int = 0  # timestamp jumps larger than 1.5 keyframe periods, kept as they are
+    notes: list[str] = field(default_factory=list)
     bytes_out: int = 0
     image_bytes: int = 0
     seconds: float = 0.0
@@ -152,9 +153,11 @@ def convert_log(
                 write_map(w, m, head.log_time_ns)
                 report.has_map = True
             prev_t: int | None = None
+            tally = ComfortTally()
             for i in range(len(raw_frames)):
                 frame = frames[i] if frames is not None else (head if i == 0 else mapped(i))
                 pool = pools.get(i) if pools is not None else None
+                tally.add(pool)
                 loaded = []
                 for cam in frame.cameras:
                     data = source.read_blob(cam.source_path)
@@ -178,6 +181,7 @@ def convert_log(
                 if progress is not None:
                     progress(1)
             report.has_agents = head.agents is not None
+            report.notes += [n for n in (tally.note(),) if n]
             report.seconds = time.perf_counter() - t0
             w.add_metadata(CONVERT_REPORT_METADATA_NAME, report.to_record())
         report.output = str(output)

@@ -66,7 +66,7 @@ from d3moe_logs.logbuild import (
 )
 from d3moe_logs.metadata import LogMetadata
 from d3moe_logs.records import Agents, EgoState, StylePool
-from d3moe_logs.style_workers import StylePoolWorkers, default_workers
+from d3moe_logs.style_workers import ComfortTally, StylePoolWorkers, default_workers
 from d3moe_logs.writer import LogWriter, MessageSink
 
 log = logging.getLogger(__name__)
@@ -708,16 +708,20 @@ def write_log(
     t0 = time.perf_counter() if t0 is None else t0
     with LogWriter(output, metadata=plan.metadata, compression=opts.compression) as w:
         states = list(keyframe_states(src, plan, report))
+        notes_at = len(report.notes)  # (the pools' note goes with the states', where the forked copy has it)
+        tally = ComfortTally()
         # started once the writer is open (no thread of its own runs yet); the pools of later keyframes are
         # computed while the earlier ones are written
         with _style_pools(plan, states, opts) as pools:
 
             def write_state(i: int) -> bool:
                 pool = pools.get(i) if pools is not None else None
+                tally.add(pool)
                 _write_state(w, plan, plan.keyframes[i], states[i], pool)
                 return pool is not None
 
             _copy(src, plan, w, opts, report, progress, write_state)
+        report.notes[notes_at:notes_at] = [n for n in (tally.note(),) if n]
         _finish(w, report, t0)
 
 
@@ -786,11 +790,14 @@ class _ForkedCopy:
         if plan.style_pool:  # the pools need every state first; otherwise each is sent as soon as it is made
             states = list(states)
         rec = RecordingSink()
+        tally = ComfortTally()
         with _style_pools(plan, states, opts) as pools:
             for i, (kf, state) in enumerate(zip(plan.keyframes, states, strict=True)):
                 pool = pools.get(i) if pools is not None else None
+                tally.add(pool)
                 _write_state(rec, plan, kf, state, pool)
                 self._send(("K", rec.take(), pool is not None))
+        mine.notes += [n for n in (tally.note(),) if n]
         self._send(("END", mine.notes, mine.agent_keyframes))
         try:
             reply = self.conn.recv()

@@ -51,7 +51,9 @@ class StylePoolWorkers:
     """Style pools of a keyframe sequence, by ``workers`` processes (in this process when ``workers <= 1``).
 
     Use as a context manager; :meth:`get` is called with increasing indices. Worker processes are forked
-    where the platform can (the map reaches them once, not with every task)."""
+    where the platform can (the map reaches them once, not with every task). The keyframes can also come one
+    by one (``total`` of them, through :meth:`add`): each chunk is started as soon as its keyframes and the
+    ``TRAJ_STEPS`` after them are in, so the first pools are computed while the later keyframes are made."""
 
     def __init__(
         self,
@@ -61,17 +63,22 @@ class StylePoolWorkers:
         map: MapData | None = None,  # (shadows the builtin: the converters' keyword)
         workers: int = 1,
         chunk: int = CHUNK_KEYFRAMES,
+        total: int | None = None,  # the number of keyframes, when more than ``egos`` are to come (add)
     ) -> None:
-        n = len(egos)
-        filled = [a if a is not None else Agents.empty(e.timestamp_ns) for e, a in zip(egos, agents)]
+        n = len(egos) if total is None else total
+        if len(egos) > n:
+            raise ValueError(f"{len(egos)} keyframes given but total is {n}")
+        self._n = n
         self._bounds = [(a, min(n, a + chunk)) for a in range(0, n, chunk)]
-        self._tasks = [(list(egos[a : b + TRAJ_STEPS]), filled[a : b + TRAJ_STEPS], b - a) for a, b in self._bounds]
+        self._egos: list[EgoState] = []
+        self._agents: list[Agents] = []
+        self._tasks: list[tuple[list[EgoState], list[Agents], int]] = []  # the chunks ready so far
         self._map = map
         self._chunk = chunk
         self._pool: ProcessPoolExecutor | None = None
         self._futures: list[Future[list[StylePool | None]]] = []
         self._done: dict[int, list[StylePool | None]] = {}
-        procs = min(workers, len(self._tasks))
+        procs = min(workers, len(self._bounds))
         if procs > 1:
             import d3moe_logs.styles  # noqa: F401 -- imported once here, inherited by forked workers
             from d3moe_logs.scoring.map_areas import map_geometry
@@ -81,7 +88,23 @@ class StylePoolWorkers:
 
             ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else None
             self._pool = ProcessPoolExecutor(max_workers=procs, mp_context=ctx, initializer=_init_worker, initargs=(map,))
-            self._futures = [self._pool.submit(_worker_chunk, *task) for task in self._tasks]
+        for ego, ag in zip(egos, agents, strict=True):
+            self.add(ego, ag)
+
+    def add(self, ego: EgoState, agents: Agents | None) -> None:
+        """The next keyframe (when the sequence comes one by one; see ``total``)."""
+        if len(self._egos) >= self._n:
+            raise ValueError(f"more than the {self._n} keyframes announced")
+        self._egos.append(ego)
+        self._agents.append(agents if agents is not None else Agents.empty(ego.timestamp_ns))
+        while len(self._tasks) < len(self._bounds):
+            a, b = self._bounds[len(self._tasks)]
+            if len(self._egos) < min(self._n, b + TRAJ_STEPS):
+                break
+            task = (self._egos[a : b + TRAJ_STEPS], self._agents[a : b + TRAJ_STEPS], b - a)
+            self._tasks.append(task)
+            if self._pool is not None:
+                self._futures.append(self._pool.submit(_worker_chunk, *task))
 
     def __enter__(self) -> StylePoolWorkers:
         return self
@@ -99,6 +122,8 @@ class StylePoolWorkers:
     def get(self, i: int) -> StylePool | None:
         """The pool of keyframe ``i`` (None where it has no full future)."""
         k = i // self._chunk
+        if k >= len(self._tasks):
+            raise RuntimeError(f"keyframe {i}'s pool needs keyframes not added yet ({len(self._egos)} of {self._n})")
         if k not in self._done:
             self._done = {}  # keyframes are asked for in order: earlier chunks are not needed again
             if self._futures:

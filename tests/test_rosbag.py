@@ -515,6 +515,7 @@ def test_style_pools_in_parallel_equal_one_call(tmp_path: Path) -> None:
     assert pools[0] == pools[1]
 
 
+@foreign
 def test_turtlesim_style_pools_say_once_that_the_motion_fails_comfort(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     """The turtle's motion fails NAVSIM's comfort bounds: one note in the report, not a warning per keyframe;
     the counts are those of the written pools."""

@@ -712,7 +712,10 @@ def write_log(
         tally = ComfortTally()
         # started once the writer is open (no thread of its own runs yet); the pools of later keyframes are
         # computed while the earlier ones are written
-        with _style_pools(plan, states, opts) as pools:
+        with _style_pools(plan, opts) as pools:
+            if pools is not None:
+                for st in states:
+                    pools.add(st.ego, st.agents)
 
             def write_state(i: int) -> bool:
                 pool = pools.get(i) if pools is not None else None
@@ -725,12 +728,12 @@ def write_log(
         _finish(w, report, t0)
 
 
-def _style_pools(plan: Plan, states: Iterable[KeyframeState], opts: RosbagOptions) -> AbstractContextManager[StylePoolWorkers | None]:
-    """The pools' workers when the plan asks for pools (``states`` is then every keyframe's), else None."""
+def _style_pools(plan: Plan, opts: RosbagOptions) -> AbstractContextManager[StylePoolWorkers | None]:
+    """The pools' workers when the plan asks for pools, else None; the keyframe states are added one by one
+    (``StylePoolWorkers.add``), and each chunk of pools starts as soon as its states are in."""
     if not plan.style_pool:
         return nullcontext(None)
-    rows = list(states)
-    return StylePoolWorkers([s.ego for s in rows], [s.agents for s in rows], workers=opts.workers or default_workers())
+    return StylePoolWorkers([], [], workers=opts.workers or default_workers(), total=len(plan.keyframes))
 
 
 def _finish(w: LogWriter, report: RosbagReport, t0: float) -> None:
@@ -787,11 +790,15 @@ class _ForkedCopy:
         self._send(("PLAN", replace(plan, inputs=None), report))  # (the child needs none of pass 1's records)
         mine = RosbagReport(bags=[])  # what the states add to the report: notes, agent keyframes
         states: Iterable[KeyframeState] = keyframe_states(src, plan, mine)
-        if plan.style_pool:  # the pools need every state first; otherwise each is sent as soon as it is made
-            states = list(states)
         rec = RecordingSink()
         tally = ComfortTally()
-        with _style_pools(plan, states, opts) as pools:
+        with _style_pools(plan, opts) as pools:
+            if pools is not None:  # a pool needs the states after its own: every state first (the first
+                made = []  # pools are computed meanwhile); otherwise each is sent as soon as it is made
+                for st in states:
+                    made.append(st)
+                    pools.add(st.ego, st.agents)
+                states = made
             for i, (kf, state) in enumerate(zip(plan.keyframes, states, strict=True)):
                 pool = pools.get(i) if pools is not None else None
                 tally.add(pool)

@@ -19,6 +19,7 @@ packages' bytecode is compiled first, as ``pip install`` compiles rosbags': an e
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
 import subprocess
 import sys
@@ -60,6 +61,38 @@ def timed(cmd: list[str]) -> float:
     return dt
 
 
+def _tree_pss_kb(pgid: int) -> int:
+    """Proportional set size (shared pages split between the processes sharing them, so forked processes
+    are not counted twice) of every process in the process group, in kB (Linux /proc)."""
+    total = 0
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            stat = Path(f"/proc/{d}/stat").read_text()
+            if int(stat.rsplit(")", 1)[1].split()[2]) != pgid:
+                continue
+            for line in Path(f"/proc/{d}/smaps_rollup").read_text().splitlines():
+                if line.startswith("Pss:"):
+                    total += int(line.split()[1])
+        except (OSError, ValueError, IndexError):
+            continue  # ended meanwhile
+    return total
+
+
+def peak_memory_mb(cmd: list[str]) -> float:
+    """The most memory the command's processes held together (sum of PSS, sampled every 20 ms); an untimed
+    run of its own, since the sampling costs CPU."""
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    peak = 0
+    while proc.poll() is None:
+        peak = max(peak, _tree_pss_kb(proc.pid))
+        time.sleep(0.02)
+    if proc.returncode != 0:
+        raise SystemExit(f"{' '.join(cmd)} failed")
+    return peak / 1024
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=300)
@@ -85,11 +118,15 @@ def main() -> None:
         "d3moe-logs convert rosbag --no-style-pool": [*ours, "--no-style-pool", "-o"],
     }
     best: dict[str, float] = {k: float("inf") for k in runs}
+    memory: dict[str, float] = {}
     try:
-        for i in range(args.repeat):
+        for i in range(args.repeat + 1):  # the last round measures memory, untimed
             for name, cmd in runs.items():
                 out = work / f"out{i}_{abs(hash(name))}" if name.startswith("rosbags") else work / f"out{i}_{abs(hash(name))}.mcap"
-                best[name] = min(best[name], timed([*cmd, str(out)]))
+                if i < args.repeat:
+                    best[name] = min(best[name], timed([*cmd, str(out)]))
+                else:
+                    memory[name] = peak_memory_mb([*cmd, str(out)])
                 if out.is_dir():
                     shutil.rmtree(out)
                 else:
@@ -98,9 +135,9 @@ def main() -> None:
         shutil.rmtree(work, ignore_errors=True)
     base = best[next(iter(runs))]
     print(f"bag: {bag.name}  {mb:.1f} MB, {args.frames} frames, cameras {args.cameras} at {args.image_size}")
-    print(f"best of {args.repeat} (whole process, start-up included):")
+    print(f"best of {args.repeat} (whole process, start-up included); peak memory: PSS of all its processes together")
     for name, dt in best.items():
-        print(f"  {name:<62} {dt:7.2f} s  {mb / dt:7.1f} MB/s  x{base / dt:.2f} vs rosbags-convert")
+        print(f"  {name:<62} {dt:7.2f} s  {mb / dt:7.1f} MB/s  x{base / dt:.2f} vs rosbags-convert  {memory[name]:5.0f} MB")
 
 
 if __name__ == "__main__":

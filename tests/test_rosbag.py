@@ -439,6 +439,39 @@ def test_a_failing_pass_1_stops_the_forked_copier(bags: dict[str, Path], tmp_pat
     assert not out.exists() and not list(tmp_path.glob(".*partial")) and not mp.active_children()
 
 
+@pytest.mark.parametrize("compression", ["none", "lz4", "bz2"])
+def test_ros1_messages_by_the_index_equal_rosbags(synth_log: Any, tmp_path: Path, compression: str) -> None:
+    """The ROS1 read that walks rosbags' index itself yields what rosbags yields, in the same order (ties
+    included), for every connection subset order and window tried; views hold the same bytes."""
+    import random
+
+    from d3moe_converters.rosbag.source import RosbagSource
+
+    bag = tmp_path / f"drive_{compression}.bag"
+    write_synth_bag(bag, synth_log, cameras=CAMS, options=SynthBagOptions(compression=compression))
+    with RosbagSource([bag]) as src:
+        assert src._ros1_messages([], None, None) is not None  # (the walk is used, not rosbags' own read)
+        conns = src.connections
+        t0, t1 = src.start_ns, src.end_ns
+        rnd = random.Random(0)
+        cases = [(None, None, None), (conns[::-1], None, None), (rnd.sample(conns, len(conns) // 2), None, None),
+                 (None, t0 + (t1 - t0) // 3, t0 + 2 * (t1 - t0) // 3), (conns[:2], t0 + 1, t1)]  # fmt: skip
+        for cs, start, stop in cases:
+            want = [(c, int(t), bytes(r)) for c, t, r in src._r.messages(connections=cs or [], start=start, stop=stop)]
+            got = list(src.messages(cs, start_ns=start, stop_ns=stop))
+            assert got == want and len(want) > 0 and all(type(r) is bytes for _, _, r in got)
+            assert [(c, t, bytes(r)) for c, t, r in src.message_views(cs, start_ns=start, stop_ns=stop)] == want
+
+
+@foreign
+def test_ros1_messages_by_the_index_on_the_turtlesim_bag() -> None:
+    from d3moe_converters.rosbag.source import RosbagSource
+
+    with RosbagSource([FOREIGN / "ros1_turtlesim_example.bag"]) as src:
+        want = [(c, int(t), bytes(r)) for c, t, r in src._r.messages()]
+        assert list(src.messages()) == want and len(want) == 8647
+
+
 def test_an_error_in_the_writing_child_reaches_the_caller(bags: dict[str, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """The copy runs in a forked child (it inherits this patch): its error is raised here, as its own class."""
     from d3moe_converters.rosbag import convert as conv

@@ -289,7 +289,7 @@ def _collect(
     # odometry and tf, the most frequent small messages, are read raw where their layout is the standard one
     raw_ok = {id(c): src.has_standard_layout(c) for c in src.connections if wanted.get(c.topic) in _POSE_KINDS}
 
-    def _read_raw(conn: Any, raw: bytes, odom: bool) -> Any:
+    def _read_raw(conn: Any, raw: bytes | memoryview, odom: bool) -> Any:
         """The OdomSample, or the TfSamples, of one message; through rosbags where raw reading cannot."""
         if raw_ok[id(conn)]:
             try:
@@ -299,7 +299,7 @@ def _collect(
         msg = src.deserialize(raw, conn.msgtype, topic=conn.topic)
         return m.odometry_sample(msg) if odom else m.tf_samples(msg)
 
-    def handle(conn: Any, t: int, raw: bytes) -> None:
+    def handle(conn: Any, t: int, raw: bytes | memoryview) -> None:
         kind = wanted[conn.topic]
         if kind == "image":
             prev_t, prev_dup = last_dup.get(conn.topic, (-1, -1))
@@ -339,7 +339,7 @@ def _collect(
             out.detections.append((t, stamp, conn.msgtype, bytes(raw)))
 
     for conns, first_ns, stop_ns in ((static_conns, None, None), (other_conns, lo_m, hi_m)):
-        for conn, t, raw in src.messages(conns, start_ns=first_ns, stop_ns=stop_ns):
+        for conn, t, raw in src.message_views(conns, start_ns=first_ns, stop_ns=stop_ns):
             handle(conn, t, raw)
             done += 1
             if progress is not None and done % 256 == 0:

@@ -14,12 +14,15 @@ chunks are out of order still streams in order.
 from __future__ import annotations
 
 import logging
+import struct
 from collections import defaultdict
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
-from typing import Any
+from typing import Any, cast
+
+import numpy as np
 
 from d3moe_converters.rosbag.rostypes import (
     ROS1_MESSAGE_ENCODING,
@@ -278,20 +281,54 @@ class RosbagSource:
         self, connections: Iterable[Any] | None = None, *, start_ns: int | None = None, stop_ns: int | None = None
     ) -> Iterator[tuple[Any, int, bytes]]:
         """(connection, log_time ns, raw bytes) in log-time order; ``stop_ns`` is exclusive."""
+        return cast("Iterator[tuple[Any, int, bytes]]", self._messages(connections, start_ns, stop_ns, views=False))
+
+    def message_views(
+        self, connections: Iterable[Any] | None = None, *, start_ns: int | None = None, stop_ns: int | None = None
+    ) -> Iterator[tuple[Any, int, bytes | memoryview]]:
+        """:meth:`messages`, but the raw bytes may be views into the chunk they were read from (no copy): for
+        a reader that only looks at them, or copies what it keeps (pass 1)."""
+        return self._messages(connections, start_ns, stop_ns, views=True)
+
+    def _messages(
+        self, connections: Iterable[Any] | None, start_ns: int | None, stop_ns: int | None, *, views: bool
+    ) -> Iterator[tuple[Any, int, bytes | memoryview]]:
         conns = list(connections) if connections is not None else []
         if connections is not None and not conns:
             return
         try:
-            for conn, t, raw in self._r.messages(connections=conns, start=start_ns, stop=stop_ns):
-                yield conn, int(t), raw
+            stream = self._ros1_messages(conns, start_ns, stop_ns, views)
+            if stream is None:
+                stream = ((c, int(t), raw) for c, t, raw in self._r.messages(connections=conns, start=start_ns, stop=stop_ns))
+            yield from stream
         except SourceError:
             raise
         except Exception as exc:
             raise SourceError(f"{self.where}: cannot read messages ({_reason(exc)})") from exc
 
-    def deserialize(self, raw: bytes, msgtype: str, *, topic: str = "") -> Any:
+    def _ros1_messages(
+        self, conns: list[Any], start_ns: int | None, stop_ns: int | None, views: bool = False
+    ) -> Iterator[tuple[Any, int, bytes | memoryview]] | None:
+        """What rosbags' ``messages`` yields for a single ROS1 bag file, in the same order, from the index
+        rosbags has read, without its per-message work (a heap merge of index entries, a parsed record
+        header and two reads from a BytesIO per message: ~35 us, most of pass 1's time on an image bag;
+        this takes ~5 us). None where rosbags must do it: several files, or a reader that does not have the
+        index structures of rosbags' ``rosbag1.Reader`` (``indexes``, ``chunks``, ``bio``)."""
+        readers = getattr(self._r, "readers", None)
+        if self.ros_version != 1 or not readers or len(readers) != 1:
+            return None
+        reader = readers[0]
+        indexes, chunks, bio = (getattr(reader, a, None) for a in ("indexes", "chunks", "bio"))
+        if not isinstance(indexes, dict) or not isinstance(chunks, dict) or bio is None:
+            return None
+        use = conns or list(reader.connections)
+        if any(c.owner is not reader or c.id not in indexes for c in use):
+            return None
+        return _ros1_walk(use, indexes, chunks, bio, start_ns, stop_ns, views)
+
+    def deserialize(self, raw: bytes | memoryview, msgtype: str, *, topic: str = "") -> Any:
         try:
-            return self._r.deserialize(raw, msgtype)
+            return self._r.deserialize(bytes(raw) if isinstance(raw, memoryview) else raw, msgtype)
         except Exception as exc:
             raise SourceError(f"{self.where}: cannot decode a {msgtype} message on {topic or '?'} ({_reason(exc)})") from exc
 
@@ -334,6 +371,63 @@ class RosbagSource:
             except Exception:  # the messages were readable; extra records are a bonus
                 log.info("could not read metadata/attachments of %s", f, exc_info=True)
         return metas, atts
+
+
+_U32 = struct.Struct("<I")
+_ROS1_MSGDATA, _ROS1_CONNECTION = 2, 7  # ROS1 bag record opcodes (the rosbag 2.0 format)
+
+
+def _ros1_walk(
+    conns: list[Any], indexes: dict[int, list[Any]], chunks: dict[int, Any], bio: Any,
+    start_ns: int | None, stop_ns: int | None, views: bool,
+) -> Iterator[tuple[Any, int, bytes | memoryview]]:  # fmt: skip
+    """The messages of ``conns`` by the bag's index: in time order, ties in the order of ``conns`` and then of
+    each connection's index (what rosbags' ``heapq.merge`` of the per-connection indexes gives)."""
+    per_conn = [indexes[c.id] for c in conns]
+    if not any(per_conn):
+        return
+    entries = np.array([e for idx in per_conn for e in idx], dtype=np.int64).reshape(-1, 3)  # time, chunk, offset
+    conn_of = np.repeat(np.arange(len(conns)), [len(idx) for idx in per_conn])
+    order = np.lexsort((np.arange(len(entries)), conn_of, entries[:, 0]))
+    times = entries[order, 0]
+    lo = 0 if start_ns is None else int(np.searchsorted(times, start_ns, side="left"))
+    hi = len(order) if stop_ns is None else int(np.searchsorted(times, stop_ns, side="left"))
+    picked = order[lo:hi]
+    current, buf = -1, b""
+    view = memoryview(buf)
+    for t, chunk_pos, offset, k in zip(
+        entries[picked, 0].tolist(), entries[picked, 1].tolist(), entries[picked, 2].tolist(), conn_of[picked].tolist()
+    ):
+        if chunk_pos != current:
+            chunk = chunks[chunk_pos]
+            bio.seek(chunk.datapos)
+            data = bio.read(chunk.datasize)
+            if len(data) != chunk.datasize:
+                raise SourceError(f"a chunk at byte {chunk_pos} is cut short")
+            buf, current = chunk.decompressor(data), chunk_pos
+            view = memoryview(buf)
+        at = offset
+        while True:  # a connection record may stand before the message its index entry points at
+            (header_len,) = _U32.unpack_from(buf, at)
+            body = at + 4 + header_len
+            (data_len,) = _U32.unpack_from(buf, body)
+            op = _ros1_op(buf, at + 4, body)
+            if op != _ROS1_CONNECTION:
+                break
+            at = body + 4 + data_len
+        if op != _ROS1_MSGDATA:
+            raise SourceError(f"the index points at a record that is not a message (chunk at byte {chunk_pos})")
+        yield conns[k], t, (view if views else buf)[body + 4 : body + 4 + data_len]
+
+
+def _ros1_op(buf: bytes, at: int, end: int) -> int:
+    """The ``op`` field of the ROS1 record header ``buf[at:end]`` (fields: uint32 length, then name=value)."""
+    while at + 4 <= end:
+        (n,) = _U32.unpack_from(buf, at)
+        if buf[at + 4 : at + 7] == b"op=":
+            return buf[at + 7]
+        at += 4 + n
+    return -1
 
 
 def _reason(exc: BaseException) -> str:

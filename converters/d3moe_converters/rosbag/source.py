@@ -8,7 +8,9 @@ ROS2 typestore. Every rosbags or parse failure surfaces as one ``SourceError`` n
 
 rosbags yields messages in log-time order (ROS1: the per-connection indexes, sorted and merged; sqlite3:
 ``ORDER BY timestamp``; mcap: chunks sorted and merged; several files: merged again), so a bag whose
-chunks are out of order still streams in order.
+chunks are out of order still streams in order. For a single ROS1 bag file the messages are read by the
+index rosbags has read, in the same order, without its per-message header parsing (``_ros1_walk``: ~5 us a
+message instead of ~35); anything else is read by rosbags itself.
 """
 
 from __future__ import annotations

@@ -472,6 +472,36 @@ def test_ros1_messages_by_the_index_on_the_turtlesim_bag() -> None:
         assert list(src.messages()) == want and len(want) == 8647
 
 
+@pytest.mark.parametrize("variant", ["ros1", "ros2_sqlite3"])
+def test_detections_are_read_raw_only_once_confirmed(bags: dict[str, Path], monkeypatch: pytest.MonkeyPatch, variant: str) -> None:
+    """The raw reading is used once it gave what rosbags gives on a message with detections; a raw reading
+    that disagrees (as another layout would) is never used, not even for later messages."""
+    from d3moe_converters.rosbag import convert as conv
+    from d3moe_converters.rosbag import mapping as mp
+    from d3moe_converters.rosbag.source import RosbagSource
+
+    with RosbagSource([bags[variant]]) as src:
+        det = [c for c in src.connections if c.msgtype == conv.DETECTION_3D_ARRAY]
+        raws = [(bytes(r), c.msgtype) for c, _, r in src.messages(det)]
+        want = [mp.detections(src.deserialize(r, typ), typ) for r, typ in raws]
+        reader = conv._DetectionReader(src, "/detections")
+        got = [reader.read(r, typ) for r, typ in raws]
+        assert reader.raw_ok == {conv.DETECTION_3D_ARRAY: True} and len(want) > 3
+        assert all(mp.same_detections(a, b) for a, b in zip(got, want))
+
+        real = mp.detections_from_raw
+
+        def shifted(raw: bytes, ros_version: int) -> mp.Detections:
+            d = real(raw, ros_version)
+            return mp.Detections(d.stamp_ns, d.frame_id, d.centers_m + 1.0, d.rotations_wxyz, d.sizes_m, d.velocities_mps, d.names, d.track_ids)
+
+        monkeypatch.setattr(mp, "detections_from_raw", shifted)
+        reader = conv._DetectionReader(src, "/detections")
+        got = [reader.read(r, typ) for r, typ in raws]
+        assert reader.raw_ok == {conv.DETECTION_3D_ARRAY: False}
+        assert all(mp.same_detections(a, b) for a, b in zip(got, want))
+
+
 def test_an_error_in_the_writing_child_reaches_the_caller(bags: dict[str, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """The copy runs in a forked child (it inherits this patch): its error is raised here, as its own class."""
     from d3moe_converters.rosbag import convert as conv

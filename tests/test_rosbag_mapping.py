@@ -209,6 +209,43 @@ def _straight_then_turn(turn: float) -> PoseTrack:
     return PoseTrack.from_samples(times, np.array(pts), np.array([yaw_to_quat_wxyz(y) for y in yaws]))
 
 
+@pytest.mark.parametrize("frame", ["", "b", "base", "base_link"])  # every alignment of what follows
+@pytest.mark.parametrize("n_dets", [0, 1, 3])
+def test_detections_read_raw_match_rosbags(frame: str, n_dets: int) -> None:
+    """vision_msgs 4.x Detection3DArray read raw, against rosbags' decoding, ROS1 and CDR: several
+    detections and results (ties: the first of the highest scores), ids of every length, no id."""
+    det_type = "vision_msgs/msg/Detection3DArray"
+    rng = np.random.default_rng(len(frame) * 5 + n_dets)
+    for store, ser, deser, version in _stores():
+        t = store.types  # type: ignore[attr-defined]
+        g, v = "geometry_msgs/msg/", "vision_msgs/msg/"
+
+        def pose(a: np.ndarray, t: dict = t, g: str = g) -> object:
+            return t[g + "Pose"](position=t[g + "Point"](x=a[0], y=a[1], z=a[2]),
+                                 orientation=t[g + "Quaternion"](x=a[3], y=a[4], z=a[5], w=a[6]))  # fmt: skip
+
+        dets = []
+        for i in range(n_dets):
+            results = [
+                t[v + "ObjectHypothesisWithPose"](
+                    hypothesis=t[v + "ObjectHypothesis"](class_id=label, score=score),
+                    pose=t[g + "PoseWithCovariance"](pose=pose(rng.normal(size=7)), covariance=rng.normal(size=36)),
+                )
+                for label, score in [("car", 0.5), ("pedestrian", 0.9), ("bicycle", 0.9)][: i + 1]
+            ]
+            bbox = t[v + "BoundingBox3D"](center=pose(rng.normal(size=7)), size=t[g + "Vector3"](x=4.5, y=1.9, z=1.6))
+            dets.append(t[v + "Detection3D"](header=_header(t, version, frame * i), results=results, bbox=bbox, id="t" * i))
+        msg = t[det_type](header=_header(t, version, frame), detections=dets)
+        raw = bytes(getattr(store, ser)(msg, det_type))
+        want = m.detections(getattr(store, deser)(raw, det_type), det_type)
+        got = m.detections_from_raw(raw, version)
+        assert m.same_detections(got, want), version
+        assert got.names[2:3] in ((), ("pedestrian",))  # (0.9 twice: the first is kept)
+        for bad in (raw[:-1], raw + b"\x00" * 9):
+            with pytest.raises(SourceError, match="not a vision_msgs 4.x Detection3DArray"):
+                m.detections_from_raw(bad, version)
+
+
 def test_driving_command_follows_navsims_rule() -> None:
     assert m.driving_command(_straight_then_turn(+1), 0) == (1, 0, 0, 0)
     assert m.driving_command(_straight_then_turn(-1), 0) == (0, 0, 1, 0)

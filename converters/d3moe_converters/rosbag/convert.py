@@ -46,6 +46,7 @@ from d3moe_converters.rosbag.poses import PoseTrack, TfTree
 from d3moe_converters.rosbag.recording import RecordingSink, Replayer, fork_available
 from d3moe_converters.rosbag.rostypes import (
     COMPRESSED_IMAGE,
+    DETECTION_3D_ARRAY,
     TF_TYPES,
     clean_frame,
     is_static_tf_topic,
@@ -550,6 +551,7 @@ def keyframe_states(src: RosbagSource, plan: Plan, report: RosbagReport) -> Iter
         return
     det_times = [t for t, _, _ in inp.detections]
     decoded: dict[int, m.Detections] = {}
+    reader = _DetectionReader(src, inp.agents_topic or "")
     unconnected_agents: set[str] = set()
     unmounted: set[str] = set()
     for kf in plan.keyframes:
@@ -572,7 +574,7 @@ def keyframe_states(src: RosbagSource, plan: Plan, report: RosbagReport) -> Iter
                 det = decoded.get(j)
                 if det is None:
                     _, typ, raw = inp.detections[j]
-                    det = decoded[j] = m.detections(src.deserialize(raw, typ, topic=inp.agents_topic), typ)
+                    det = decoded[j] = reader.read(raw, typ)
                 ego_from = _ego_from_frame(det.frame_id, kt, inp.tree, inp.track, plan.world_frame, plan.ego_frame)
                 if ego_from is None:
                     unconnected_agents.add(det.frame_id)
@@ -584,6 +586,34 @@ def keyframe_states(src: RosbagSource, plan: Plan, report: RosbagReport) -> Iter
         report.notes.append(f"camera {name}: no tf from {plan.ego_frame} to its frame; assumed at the ego origin looking forward")
     for f in sorted(unconnected_agents):
         report.notes.append(f"detections in frame {f!r} not connected to {plan.ego_frame}; those keyframes have no agents")
+
+
+class _DetectionReader:
+    """Detection messages decoded by rosbags, or read raw (``mapping.detections_from_raw``, ~4x quicker) once
+    the raw reading has given exactly what rosbags gives for a message of the topic with detections in it;
+    never raw for a type or layout where it did not."""
+
+    def __init__(self, src: RosbagSource, topic: str) -> None:
+        self.src, self.topic = src, topic
+        self.raw_ok: dict[str, bool] = {}  # per type: True once confirmed, False once refuted
+
+    def read(self, raw: bytes, msgtype: str) -> m.Detections:
+        ok = self.raw_ok.get(msgtype)
+        if msgtype == DETECTION_3D_ARRAY and ok is not False:
+            try:
+                fast = m.detections_from_raw(raw, self.src.ros_version)
+            except SourceError:
+                fast = None
+            if ok and fast is not None:
+                return fast
+            full = m.detections(self.src.deserialize(raw, msgtype, topic=self.topic), msgtype)
+            if fast is None or not m.same_detections(fast, full):
+                self.raw_ok[msgtype] = False
+                log.debug("%s: detections are not of the vision_msgs 4.x layout; decoded by rosbags", self.topic)
+            elif fast.names:
+                self.raw_ok[msgtype] = True
+            return full
+        return m.detections(self.src.deserialize(raw, msgtype, topic=self.topic), msgtype)
 
 
 def _restamp(s: m.OdomSample, t: int) -> m.OdomSample:

@@ -435,6 +435,74 @@ def detections(msg: Any, msgtype: str) -> Detections:
     return _detections_from_rows(stamp, frame, rows)
 
 
+_U32 = {e: struct.Struct(e + "I") for e in "<>"}
+_F64 = {e: struct.Struct(e + "d") for e in "<>"}
+_F64X10 = {e: struct.Struct(e + "10d") for e in "<>"}  # a Pose (position, orientation x y z w) and a Vector3
+_RESULT_TAIL = 7 + 36  # float64s of an ObjectHypothesisWithPose after its score: the pose, its covariance
+
+
+def detections_from_raw(raw: bytes | memoryview, ros_version: int) -> Detections:
+    """:func:`detections` of a serialized ``vision_msgs/Detection3DArray`` of the 4.x layout (ROS2 Humble:
+    results are ``ObjectHypothesisWithPose`` with ``hypothesis.class_id``, each Detection3D ends with
+    ``string id``), read without decoding it. Other layouts misread: the caller checks that this gives what
+    rosbags' decoder gives for the connection before relying on it (``convert.keyframe_states``)."""
+    try:
+        stamp, frame, pos = split_header(raw, ros_version)
+        cdr = ros_version != 1
+        endian = "<" if not cdr or raw[1] == 1 else ">"
+        u32 = _U32[endian]
+        pos = _align(pos, 4) if cdr else pos
+        (n_det,) = u32.unpack_from(raw, pos)
+        pos += 4
+        rows: list[tuple[Any, ...]] = []
+        for i in range(n_det):
+            pos = _skip_header(raw, pos, ros_version, endian)
+            pos = _align(pos, 4) if cdr else pos
+            (n_res,) = u32.unpack_from(raw, pos)
+            pos += 4
+            label, best = "", 0.0
+            for r in range(n_res):
+                class_id, pos = _string(raw, pos, ros_version, endian)
+                pos = _align(pos, 8) if cdr else pos
+                (score,) = _F64[endian].unpack_from(raw, pos)
+                pos += 8 + 8 * _RESULT_TAIL
+                if r == 0 or score > best:  # the first of the highest scores, as max() keeps
+                    label, best = class_id, score
+            pos = _align(pos, 8) if cdr else pos
+            v = _F64X10[endian].unpack_from(raw, pos)
+            pos += 80
+            track, pos = _string(raw, pos, ros_version, endian)
+            center, rotation, size = (v[0], v[1], v[2]), (v[6], v[3], v[4], v[5]), (v[7], v[8], v[9])
+            rows.append((center, rotation, size, (0.0, 0.0, 0.0), class_name(label), track or str(i)))
+        if pos != len(raw) and not (cdr and pos < len(raw) < pos + 8):
+            raise struct.error(f"{len(raw)} bytes where the layout ends at {pos}")
+    except (struct.error, IndexError) as exc:
+        raise SourceError(f"not a vision_msgs 4.x Detection3DArray ({exc})") from exc
+    return _detections_from_rows(stamp, frame, rows)
+
+
+def _skip_header(raw: bytes | memoryview, pos: int, ros_version: int, endian: str) -> int:
+    """The position after a ``std_msgs/Header`` at ``pos`` (ROS1: seq, stamp, frame_id; CDR: aligned stamp
+    and frame_id)."""
+    if ros_version == 1:
+        return _string(raw, pos + 12, 1, endian)[1]
+    return _string(raw, _align(pos, 4) + 8, 2, endian)[1]
+
+
+def same_detections(a: Detections, b: Detections) -> bool:
+    """Whether two readings of one message agree exactly (what the raw reader is checked with)."""
+    return (
+        a.stamp_ns == b.stamp_ns
+        and a.frame_id == b.frame_id
+        and a.names == b.names
+        and a.track_ids == b.track_ids
+        and all(
+            np.array_equal(getattr(a, f), getattr(b, f))
+            for f in ("centers_m", "rotations_wxyz", "sizes_m", "velocities_mps")
+        )
+    )
+
+
 def _quat_matrices(q_wxyz: np.ndarray) -> np.ndarray:
     """(N, 3, 3) rotation matrices of (N, 4) quaternions (w, x, y, z), normalised first."""
     q = np.asarray(q_wxyz, dtype=np.float64).reshape(-1, 4)

@@ -463,6 +463,26 @@ def test_ros1_messages_by_the_index_equal_rosbags(synth_log: Any, tmp_path: Path
             assert [(c, t, bytes(r)) for c, t, r in src.message_views(cs, start_ns=start, stop_ns=stop)] == want
 
 
+def test_ros1_read_by_the_index_that_disagrees_with_rosbags_is_not_used(
+    bags: dict[str, Path], monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Each read checks its first messages against rosbags' own; a disagreement (as a rosbags whose index
+    structures had changed would give) falls back to rosbags' read, with a warning."""
+    from d3moe_converters.rosbag import source as source_mod
+
+    real = source_mod._ros1_walk
+
+    def garbled(*args: Any) -> Any:
+        for c, t, raw in real(*args):
+            yield c, t, bytes(raw)[::-1]
+
+    monkeypatch.setattr(source_mod, "_ros1_walk", garbled)
+    with source_mod.RosbagSource([bags["ros1"]]) as src:
+        want = [(c, int(t), bytes(r)) for c, t, r in src._r.messages()]
+        assert list(src.messages()) == want
+    assert any("disagrees with rosbags" in r.getMessage() for r in caplog.records)
+
+
 @foreign
 def test_ros1_messages_by_the_index_on_the_turtlesim_bag() -> None:
     from d3moe_converters.rosbag.source import RosbagSource

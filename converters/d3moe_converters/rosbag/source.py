@@ -15,6 +15,7 @@ message instead of ~35); anything else is read by rosbags itself.
 
 from __future__ import annotations
 
+import itertools
 import logging
 import struct
 from collections import defaultdict
@@ -326,7 +327,15 @@ class RosbagSource:
         use = conns or list(reader.connections)
         if any(c.owner is not reader or c.id not in indexes for c in use):
             return None
-        return _ros1_walk(use, indexes, chunks, bio, start_ns, stop_ns, views)
+        walk = _ros1_walk(use, indexes, chunks, bio, start_ns, stop_ns, views)
+        # the first messages are checked against rosbags' own read, so that a rosbags whose structures mean
+        # something else than they do today is noticed (and then read through) rather than misread
+        head = list(itertools.islice(walk, _ROS1_CHECKED))
+        ref = itertools.islice(reader.messages(connections=use, start=start_ns, stop=stop_ns), _ROS1_CHECKED)
+        if [(c, t, bytes(r)) for c, t, r in head] != [(c, int(t), bytes(r)) for c, t, r in ref]:
+            log.warning("%s: reading by the index disagrees with rosbags; reading through rosbags", self.where)
+            return None
+        return itertools.chain(head, walk)
 
     def deserialize(self, raw: bytes | memoryview, msgtype: str, *, topic: str = "") -> Any:
         try:
@@ -376,6 +385,7 @@ class RosbagSource:
 
 
 _U32 = struct.Struct("<I")
+_ROS1_CHECKED = 8  # messages of each read compared with rosbags' own (_ros1_messages)
 _ROS1_MSGDATA, _ROS1_CONNECTION = 2, 7  # ROS1 bag record opcodes (the rosbag 2.0 format)
 
 

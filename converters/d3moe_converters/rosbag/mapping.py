@@ -59,18 +59,9 @@ def split_header(raw: bytes | memoryview, ros_version: int) -> tuple[int, str, i
     frame_id\\0``. Either way the frame id starts at byte 16.
     """
     try:
-        if ros_version == 1:
-            sec, nsec, n = struct.unpack_from("<III", raw, 4)
-            frame = bytes(raw[16 : 16 + n])
-        else:
-            endian = "<" if raw[1] == 1 else ">"
-            sec, nsec, n = struct.unpack_from(endian + "iII", raw, 4)
-            frame = bytes(raw[16 : 16 + max(0, n - 1)])
+        return _header_at(raw, 0 if ros_version == 1 else 4, ros_version, _endian(raw, ros_version))
     except (struct.error, IndexError) as exc:
-        raise SourceError(f"message too short for a header ({len(raw)} bytes)") from exc
-    if 16 + n > len(raw):
-        raise SourceError(f"header frame_id runs past the message ({len(raw)} bytes)")
-    return int(sec) * 1_000_000_000 + int(nsec), clean_frame(frame.decode("utf-8", "replace")), 16 + n
+        raise SourceError(f"message too short for its header ({exc}; {len(raw)} bytes)") from exc
 
 
 def header_from_raw(raw: bytes | memoryview, ros_version: int) -> tuple[int, str]:
@@ -144,6 +135,32 @@ def _align(pos: int, n: int) -> int:
     return 4 + -(-(pos - 4) // n) * n
 
 
+def _endian(raw: bytes | memoryview, ros_version: int) -> str:
+    """The struct byte order of a serialized message: ROS1 is little endian; CDR says so in byte 1 of its
+    encapsulation header (1: little endian)."""
+    return "<" if ros_version == 1 or raw[1] == 1 else ">"
+
+
+def _header_at(raw: bytes | memoryview, pos: int, ros_version: int, endian: str) -> tuple[int, str, int]:
+    """(stamp ns, frame_id, position after it) of a ``std_msgs/Header`` at ``pos``. ROS1: ``uint32 seq, uint32
+    sec, uint32 nsec, string frame_id``; CDR (aligned to 4): ``int32 sec, uint32 nanosec, string frame_id``."""
+    if ros_version == 1:
+        sec, nsec = struct.unpack_from("<II", raw, pos + 4)  # after the sequence number
+        pos += 12
+    else:
+        pos = _align(pos, 4)
+        sec, nsec = struct.unpack_from(endian + "iI", raw, pos)
+        pos += 8
+    frame, pos = _string(raw, pos, ros_version, endian)
+    return int(sec) * 1_000_000_000 + int(nsec), clean_frame(frame), pos
+
+
+def _ends_at(raw: bytes | memoryview, pos: int, ros_version: int) -> None:
+    """Raises unless the layout read ends the message at ``pos`` (CDR may pad the end to 8 bytes)."""
+    if pos != len(raw) and not (ros_version != 1 and pos < len(raw) < pos + 8):
+        raise struct.error(f"{len(raw)} bytes where the layout ends at {pos}")
+
+
 def _string(raw: bytes | memoryview, pos: int, ros_version: int, endian: str) -> tuple[str, int]:
     """(text, position after it) of a serialized ``string`` at ``pos`` (CDR: aligned, NUL-terminated)."""
     if ros_version == 1:
@@ -164,13 +181,11 @@ def odometry_sample_from_raw(raw: bytes | memoryview, ros_version: int) -> OdomS
     """:func:`odometry_sample` of a serialized standard ``nav_msgs/Odometry``, read without decoding it."""
     try:
         stamp, frame, pos = split_header(raw, ros_version)
-        endian = "<" if ros_version == 1 or raw[1] == 1 else ">"
+        endian = _endian(raw, ros_version)
         child, pos = _string(raw, pos, ros_version, endian)
         if ros_version != 1:
             pos = _align(pos, 8)
-        end = pos + _ODOM_BODY
-        if end != len(raw) and not (ros_version != 1 and end < len(raw) < end + 8):
-            raise struct.error(f"{len(raw)} bytes where the layout ends at {end}")
+        _ends_at(raw, pos + _ODOM_BODY, ros_version)
         v = _ODOM_FLOATS[endian].unpack_from(raw, pos)
     except (struct.error, IndexError) as exc:
         raise SourceError(f"not a standard nav_msgs/Odometry ({exc})") from exc
@@ -189,19 +204,12 @@ def tf_samples_from_raw(raw: bytes | memoryview, ros_version: int) -> list[TfSam
     """:func:`tf_samples` of a serialized standard ``tf2_msgs/TFMessage``, read without decoding it."""
     out = []
     try:
-        endian = "<" if ros_version == 1 or raw[1] == 1 else ">"
+        endian = _endian(raw, ros_version)
         pos = 0 if ros_version == 1 else 4
         (count,) = struct.unpack_from(endian + "I", raw, pos)
         pos += 4
         for _ in range(count):
-            if ros_version == 1:
-                sec, nsec = struct.unpack_from("<II", raw, pos + 4)  # after the sequence number
-                pos += 12
-            else:
-                pos = _align(pos, 4)
-                sec, nsec = struct.unpack_from(endian + "iI", raw, pos)
-                pos += 8
-            parent, pos = _string(raw, pos, ros_version, endian)
+            stamp, parent, pos = _header_at(raw, pos, ros_version, endian)
             child, pos = _string(raw, pos, ros_version, endian)
             if ros_version != 1:
                 pos = _align(pos, 8)
@@ -209,15 +217,14 @@ def tf_samples_from_raw(raw: bytes | memoryview, ros_version: int) -> list[TfSam
             pos += _TRANSFORM[endian].size
             out.append(
                 TfSample(
-                    stamp_ns=int(sec) * 1_000_000_000 + int(nsec),
-                    parent=clean_frame(parent),
+                    stamp_ns=stamp,
+                    parent=parent,
                     child=clean_frame(child),
                     translation_m=(v[0], v[1], v[2]),
                     rotation_wxyz=(v[6], v[3], v[4], v[5]),
                 )
             )
-        if pos != len(raw) and not (ros_version != 1 and pos < len(raw) < pos + 8):
-            raise struct.error(f"{len(raw)} bytes where the layout ends at {pos}")
+        _ends_at(raw, pos, ros_version)
     except (struct.error, IndexError) as exc:
         raise SourceError(f"not a standard tf2_msgs/TFMessage ({exc})") from exc
     return out
@@ -286,7 +293,7 @@ def compressed_image_from_raw(raw: bytes | memoryview, ros_version: int) -> tupl
     """
     _, _, pos = split_header(raw, ros_version)
     try:
-        endian = "<" if ros_version == 1 or raw[1] == 1 else ">"
+        endian = _endian(raw, ros_version)
         fmt, pos = _string(raw, pos, ros_version, endian)
         if ros_version != 1:
             pos = _align(pos, 4)
@@ -449,14 +456,14 @@ def detections_from_raw(raw: bytes | memoryview, ros_version: int) -> Detections
     try:
         stamp, frame, pos = split_header(raw, ros_version)
         cdr = ros_version != 1
-        endian = "<" if not cdr or raw[1] == 1 else ">"
+        endian = _endian(raw, ros_version)
         u32 = _U32[endian]
         pos = _align(pos, 4) if cdr else pos
         (n_det,) = u32.unpack_from(raw, pos)
         pos += 4
         rows: list[tuple[Any, ...]] = []
         for i in range(n_det):
-            pos = _skip_header(raw, pos, ros_version, endian)
+            _, _, pos = _header_at(raw, pos, ros_version, endian)
             pos = _align(pos, 4) if cdr else pos
             (n_res,) = u32.unpack_from(raw, pos)
             pos += 4
@@ -474,19 +481,10 @@ def detections_from_raw(raw: bytes | memoryview, ros_version: int) -> Detections
             track, pos = _string(raw, pos, ros_version, endian)
             center, rotation, size = (v[0], v[1], v[2]), (v[6], v[3], v[4], v[5]), (v[7], v[8], v[9])
             rows.append((center, rotation, size, (0.0, 0.0, 0.0), class_name(label), track or str(i)))
-        if pos != len(raw) and not (cdr and pos < len(raw) < pos + 8):
-            raise struct.error(f"{len(raw)} bytes where the layout ends at {pos}")
+        _ends_at(raw, pos, ros_version)
     except (struct.error, IndexError) as exc:
         raise SourceError(f"not a vision_msgs 4.x Detection3DArray ({exc})") from exc
     return _detections_from_rows(stamp, frame, rows)
-
-
-def _skip_header(raw: bytes | memoryview, pos: int, ros_version: int, endian: str) -> int:
-    """The position after a ``std_msgs/Header`` at ``pos`` (ROS1: seq, stamp, frame_id; CDR: aligned stamp
-    and frame_id)."""
-    if ros_version == 1:
-        return _string(raw, pos + 12, 1, endian)[1]
-    return _string(raw, _align(pos, 4) + 8, 2, endian)[1]
 
 
 def same_detections(a: Detections, b: Detections) -> bool:

@@ -598,22 +598,23 @@ class _DetectionReader:
         self.raw_ok: dict[str, bool] = {}  # per type: True once confirmed, False once refuted
 
     def read(self, raw: bytes, msgtype: str) -> m.Detections:
-        ok = self.raw_ok.get(msgtype)
-        if msgtype == DETECTION_3D_ARRAY and ok is not False:
+        trying = msgtype == DETECTION_3D_ARRAY and self.raw_ok.get(msgtype) is not False
+        fast: m.Detections | None = None
+        if trying:
             try:
                 fast = m.detections_from_raw(raw, self.src.ros_version)
             except SourceError:
-                fast = None
-            if ok and fast is not None:
+                pass
+            if fast is not None and self.raw_ok.get(msgtype):
                 return fast
-            full = m.detections(self.src.deserialize(raw, msgtype, topic=self.topic), msgtype)
+        full = m.detections(self.src.deserialize(raw, msgtype, topic=self.topic), msgtype)
+        if trying:
             if fast is None or not m.same_detections(fast, full):
                 self.raw_ok[msgtype] = False
                 log.debug("%s: detections are not of the vision_msgs 4.x layout; decoded by rosbags", self.topic)
             elif fast.names:
                 self.raw_ok[msgtype] = True
-            return full
-        return m.detections(self.src.deserialize(raw, msgtype, topic=self.topic), msgtype)
+        return full
 
 
 def _restamp(s: m.OdomSample, t: int) -> m.OdomSample:
@@ -875,8 +876,6 @@ def _copy_in_child(
                 raise _Stopped
             plan, report = msg[1], msg[2]
             n_notes = len(report.notes)
-            if ahead is not None and plan.window != (None, None):  # (never: read ahead only without a window)
-                ahead = None
             with LogWriter(output, metadata=plan.metadata, compression=opts.compression) as w:
                 replay = Replayer(w)
 

@@ -112,19 +112,17 @@ class ChunkedWriter:
             raise ValueError(f"compression must be one of {COMPRESSIONS}, got {compression!r}")
         self._zstd_level = zstd_level
         threads = max(1, threads)
-        max_pending = max(max_pending, threads)
         self._stream = stream
         self._pos = stream.tell() if stream.seekable() else 0
         self._chunk_size = chunk_size
         self._compression = compression
-        self._max_pending = max(1, max_pending)
+        self._max_pending = max(max_pending, threads)
         self._free: list[bytearray] = []  # buffers of written chunks, filled again (see _new_chunk)
         self._chunk = self._new_chunk()
         self._pending: deque[_Pending] = deque()
         self._worker_failed = False
         self._pool: ThreadPoolExecutor | None = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="mcap-chunk")
-        self._turn = threading.Condition()  # chunks are written in the order they were sealed
-        self._sealed = 0
+        self._turn = threading.Condition()  # chunks are written in the order they were sealed (_chunks)
         self._next_to_write = 0
         self._schemas: list[Schema] = []
         self._channels: list[Channel] = []
@@ -326,8 +324,7 @@ class ChunkedWriter:
         if self._pool is None:
             raise RuntimeError("the MCAP writer is closed")
         self._write_pending(self._max_pending - 1)
-        self._pending.append(_Pending(chunk, self._pool.submit(self._compress_and_write, chunk, self._sealed)))
-        self._sealed += 1
+        self._pending.append(_Pending(chunk, self._pool.submit(self._compress_and_write, chunk, self._chunks)))
         self._chunk = self._new_chunk()
         self._chunks += 1
 

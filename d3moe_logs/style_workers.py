@@ -133,7 +133,7 @@ class StylePoolWorkers:
         return self._done[k][i - self._bounds[k][0]]
 
     def all(self) -> list[StylePool | None]:
-        return [self.get(i) for i in range(sum(b - a for a, b in self._bounds))]
+        return [self.get(i) for i in range(self._n)]
 
 
 class ComfortTally:

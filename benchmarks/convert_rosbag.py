@@ -4,9 +4,9 @@ The bag is the synthetic world written as ROS1 (``d3moe-logs synth rosbag``), im
 cameras at 1920x1080 JPEG over 300 keyframes (2 Hz), with 10 Hz odometry and tf and 2 Hz detections. Both
 tools run as separate processes (start-up included), alternately, ``--repeat`` times; the best time of
 each is reported as MB/s of source bag, then one more untimed round samples each run's peak memory (the
-PSS of all its processes together, every 20 ms; Linux). ``rosbags-convert`` re-frames every message (ROS1 -> CDR) into a
-ROS2 mcap bag; ``d3moe-logs`` copies every message unchanged *and* writes the /d3moe keyframes (ego state,
-agents, images, calibration, tf, markers, style pool).
+PSS of all its processes together, every 20 ms; Linux). ``rosbags-convert`` re-frames every message
+(ROS1 -> CDR) into a ROS2 mcap bag; ``d3moe-logs`` copies every message unchanged *and* writes the /d3moe
+keyframes (ego state, agents, images, calibration, tf, markers, style pool).
 
     python benchmarks/convert_rosbag.py                      # 8 cameras, 300 frames (~200 MB bag)
     python benchmarks/convert_rosbag.py --cameras CAM_F0     # 1 camera (~35 MB bag)

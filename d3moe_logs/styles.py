@@ -38,7 +38,6 @@ its scores, its kinematic features (:func:`d3moe_logs.kinematics.features_dict`)
 from __future__ import annotations
 
 import logging
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from functools import cached_property, lru_cache
@@ -55,11 +54,10 @@ from d3moe_logs.scoring import (
     ForecastColumn,
     ScoreResult,
     ScorerMode,
-    causal_forecast,
     simulate,
 )
 from d3moe_logs.scoring.constants import EGO_FRONT_LENGTH_M, EGO_HALF_WIDTH_M, SIM_DT_S
-from d3moe_logs.scoring.forecast import OracleFrames
+from d3moe_logs.scoring.forecast import OracleFrames, causal_forecasts
 from d3moe_logs.scoring.paths import Polyline, lane_reference_path_in_ego_frame, segment_lengths
 from d3moe_logs.scoring.pdm import ScoringScene, raw_progress_of_states, score_scenes
 from d3moe_logs.scoring.simulate import SimulatedStates, simulate_scenes, smoothstep
@@ -122,22 +120,35 @@ class _Path:
     def polyline(self) -> Polyline | None:
         return Polyline.from_points(self.xy)
 
-    def curve_speed_limit(self) -> tuple[np.ndarray, np.ndarray]:
-        """(arc-length grid, speed limit): lateral acceleration bound, anticipated by a braking profile."""
+    def lateral_speed_limit(self) -> np.ndarray:
+        """The lateral acceleration bound's speed limit at arc lengths k * ``_CURVE_GRID_M`` (inf on a path too
+        short to have a curvature); :func:`_curve_speed_limits` anticipates it."""
         grid = np.arange(0.0, self.s[-1] + _CURVE_GRID_M, _CURVE_GRID_M)  # exactly k * 0.5 m
         heading = np.interp(grid, self.s, self.heading)
         if len(grid) < 3:
-            return grid, np.full(len(grid), np.inf)
+            return np.full(len(grid), np.inf)
         kappa = np.abs(np.gradient(heading, grid))
         kappa = np.convolve(kappa, np.ones(5) / 5.0, mode="same")  # 2.5 m moving average
-        raw = np.sqrt(LAT_ACCEL_LIMIT_MPS2 / np.maximum(kappa, 1e-6)).tolist()
-        # brake in time for the tighter bends ahead; the grid steps are exactly _CURVE_GRID_M
-        room2 = 2.0 * CURVE_BRAKE_MPS2 * _CURVE_GRID_M
-        ahead = raw[-1]
-        for i in range(len(raw) - 2, -1, -1):
-            here = min(raw[i], math.sqrt(ahead**2 + room2))
-            raw[i] = ahead = here
-        return grid, np.array(raw)
+        return np.sqrt(LAT_ACCEL_LIMIT_MPS2 / np.maximum(kappa, 1e-6))
+
+
+def _curve_speed_limits(paths: Sequence[_Path]) -> list[np.ndarray]:
+    """Each path's curve speed limit on its arc-length grid (k * ``_CURVE_GRID_M``): the lateral acceleration
+    bound, anticipated by braking at ``CURVE_BRAKE_MPS2`` for the tighter bends ahead,
+    ``limit[i] = min(lateral[i], sqrt(limit[i + 1]^2 + 2 b dx))`` from the path's end backwards. The paths are
+    swept together, aligned at their ends (the rows' padding in front is never read)."""
+    lateral = [path.lateral_speed_limit() for path in paths]
+    if not lateral:
+        return []
+    width = max(len(v) for v in lateral)
+    table = np.full((len(lateral), width), np.inf)
+    for row, v in zip(table, lateral):
+        row[width - len(v) :] = v
+    room2 = 2.0 * CURVE_BRAKE_MPS2 * _CURVE_GRID_M  # (the grid steps are exactly _CURVE_GRID_M)
+    ahead = table[:, -1]
+    for i in range(width - 2, -1, -1):
+        ahead = table[:, i] = np.minimum(table[:, i], np.sqrt(ahead * ahead + room2))
+    return [row[width - len(v) :].copy() for row, v in zip(table, lateral)]
 
 
 def _dedupe(s: np.ndarray, xy: np.ndarray, heading: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -301,11 +312,54 @@ class _Family:
         others only where these leave the choice open (see :func:`_choose_all`)."""
         return not self.fallback and self.stage <= 1
 
-    def candidates(self, poses: np.ndarray) -> list[_Candidate]:
-        return [
-            _Candidate(self.style, self.rule, p, poses[k], stage=self.stage, fallback=self.fallback)
-            for k, p in enumerate(self.params)
-        ]
+    @property
+    def kind(self) -> tuple[Style, int, bool, int]:
+        """What :func:`_layout` reads of the family: style, stage, fallback and size."""
+        return self.style, self.stage, self.fallback, len(self)
+
+
+@dataclass(frozen=True, eq=False)
+class _Layout:
+    """Where the candidates of a keyframe's pool come from, row by row: row 0 is the logged drive (normal),
+    then every family's candidates in family order. Read-only arrays, shared by keyframes alike."""
+
+    family: np.ndarray  # (N,) index of the row's family, -1 for the logged drive
+    member: np.ndarray  # (N,) the row's index in its family
+    aggressive: np.ndarray  # (N,) bool
+    conservative: np.ndarray  # (N,) bool
+    fallback: np.ndarray  # (N,) bool
+    stage: np.ndarray  # (N,) conservative cascade stage, 0 otherwise
+    first_round: np.ndarray  # increasing rows: the logged drive and the first-round families' candidates
+
+
+@lru_cache(maxsize=64)
+def _layout(kinds: tuple[tuple[Style, int, bool, int], ...]) -> _Layout:
+    """The :class:`_Layout` of families of these :attr:`_Family.kind` s (the pools of a log have only a few)."""
+    sizes = np.array([1] + [size for *_, size in kinds], dtype=np.int64)
+
+    def per_row(values: Sequence[object], dtype: type) -> np.ndarray:
+        out: np.ndarray = np.repeat(np.array(values, dtype=dtype), sizes)
+        out.setflags(write=False)
+        return out
+
+    styles = [Style.NORMAL] + [style for style, *_ in kinds]
+    stages = [0] + [stage for _, stage, _, _ in kinds]
+    fallbacks = [False] + [fallback for _, _, fallback, _ in kinds]
+    # (as _Family.first_round)
+    first = per_row([not fb and st <= 1 for st, fb in zip(stages, fallbacks)], bool)
+    member = np.arange(int(sizes.sum())) - np.repeat(np.cumsum(sizes) - sizes, sizes)
+    member.setflags(write=False)
+    rows = np.flatnonzero(first)
+    rows.setflags(write=False)
+    return _Layout(
+        family=per_row(range(-1, len(kinds)), np.int64),
+        member=member,
+        aggressive=per_row([s is Style.AGGRESSIVE for s in styles], bool),
+        conservative=per_row([s is Style.CONSERVATIVE for s in styles], bool),
+        fallback=per_row(fallbacks, bool),
+        stage=per_row(stages, np.int64),
+        first_round=rows,
+    )
 
 
 @dataclass(frozen=True, eq=False)
@@ -318,6 +372,36 @@ class _PathLimits:
     lead_speed2: np.ndarray  # (len(_T_FINE),) the square of its speed along the path
 
 
+@dataclass(frozen=True, eq=False)
+class _LoggedMotion:
+    """The logged drives of several keyframes as the scorer simulates them, and what the tracker reads of
+    them, one row per keyframe; ``row`` picks one (:func:`_logged_motions`, ``dataclasses.replace``)."""
+
+    states: SimulatedStates  # (K rows)
+    v0: np.ndarray  # (K,) the ego's current speed
+    speed_fine: np.ndarray  # (K, len(_T_FINE)) the logged speed profile on the fine time grid
+    accel_fine: np.ndarray  # (K, len(_T_FINE)) its rate of change
+    speed_cap: np.ndarray  # (K,) SPEED_CAP_MPS, or the logged maximum if higher
+    xy: np.ndarray  # (K, 41, 2) the logged path at 10 Hz
+    row: int = 0
+
+
+def _logged_motions(egos: Sequence[EgoState], states: SimulatedStates) -> list[_LoggedMotion]:
+    """One :class:`_LoggedMotion` per keyframe (row k of ``states``, the logged drive simulated from
+    ``egos[k]``), computed for all at once."""
+    v = np.nan_to_num(np.array([ego.velocity_mps for ego in egos], dtype=np.float64).reshape(-1, 2))
+    speed_fine = np.stack([np.interp(_T_FINE, _T_SIM, speed) for speed in states.speed_mps])
+    motion = _LoggedMotion(
+        states,
+        np.hypot(v[:, 0], v[:, 1]),
+        speed_fine,
+        np.gradient(speed_fine, _DT, axis=1),  # (row by row what np.gradient of one row gives)
+        np.maximum(SPEED_CAP_MPS, speed_fine.max(axis=1)),
+        np.stack([states.x_m, states.y_m], axis=-1),
+    )
+    return [replace(motion, row=k) for k in range(len(egos))]
+
+
 class _Scene:
     """What every candidate of one keyframe shares: the logged motion, its path, the lane, the agents.
 
@@ -325,29 +409,28 @@ class _Scene:
 
     def __init__(
         self,
-        ego: EgoState,
         logged: np.ndarray,
         forecast: AgentForecast,
         map_data: MapData | None,
         pose: np.ndarray,
-        logged_states: SimulatedStates | None = None,
+        motion: _LoggedMotion,
     ) -> None:
-        sim = simulate(logged[None], ego) if logged_states is None else logged_states
-        self.logged_states = sim  # the logged drive as the scorer simulates it
+        """``motion``: row ``k`` of :func:`_logged_motions` (of the logged drive as the scorer simulates it)."""
+        self.logged_states = motion.states.rows(slice(motion.row, motion.row + 1))
         self.forecast = forecast
         self.lane: Polyline | None = None  # the lane centerline ahead, ego frame
         if map_data is not None and map_data.lanes:
             ref_world = local_to_global_se2(pose, logged)[:, :2]
             self.lane = lane_reference_path_in_ego_frame(map_data, pose, reference_world_xy=ref_world)
-        v = np.nan_to_num(np.asarray(ego.velocity_mps, dtype=np.float64))
-        self.v0 = float(np.hypot(v[0], v[1]))
-        self.speed_log_fine = np.interp(_T_FINE, _T_SIM, sim.speed_mps[0])  # logged speed profile
-        self.accel_log_fine = np.gradient(self.speed_log_fine, _DT)  # ... and its rate of change
-        self.speed_cap = max(SPEED_CAP_MPS, float(self.speed_log_fine.max()))  # (never below the logged one)
-        self.base_xy = np.stack([sim.x_m[0], sim.y_m[0]], axis=-1)  # logged path at 10 Hz
-        self.base_heading = sim.heading_rad[0]
+        k = motion.row
+        self.v0 = float(motion.v0[k])
+        self.speed_log_fine = motion.speed_fine[k]  # logged speed profile
+        self.accel_log_fine = motion.accel_fine[k]  # ... and its rate of change
+        self.speed_cap = float(motion.speed_cap[k])  # (never below the logged one)
+        self.base_xy = motion.xy[k]  # logged path at 10 Hz
+        self.base_heading = motion.states.heading_rad[k]
         self._paths: dict[bool, _Path] = {}
-        self._limits: dict[int, _PathLimits] = {}
+        self.limits: dict[int, _PathLimits] = {}  # by id of the path (see _path_limits)
 
     def path(self, *, centred: bool = False) -> _Path:
         centred = centred and self.lane is not None
@@ -363,18 +446,24 @@ class _Scene:
             self._paths[centred] = _build_path(base, heading, self.lane, extension_m=0.4 * seg + 20.0)
         return self._paths[centred]
 
-    def limits(self, path: _Path) -> _PathLimits:
-        key = id(path)
-        if key not in self._limits:
-            _, limit = path.curve_speed_limit()
-            slope = np.zeros(len(limit))
-            with np.errstate(invalid="ignore"):
-                slope[:-1] = (limit[1:] - limit[:-1]) / _CURVE_GRID_M
-            slope[~np.isfinite(slope)] = 0.0  # an unlimited path: np.interp gives inf, so does 0 * d + inf
-            lead, lead_speed = _lead(path, self.forecast)
-            speed2 = np.array([v**2 for v in lead_speed.tolist()])  # (Python's square, as the tracker's)
-            self._limits[key] = _PathLimits(limit, slope, lead, speed2)
-        return self._limits[key]
+
+
+def _path_limits(scene_paths: Sequence[tuple[_Scene, _Path]]) -> list[_PathLimits]:
+    """The :class:`_PathLimits` of each (scene, one of its paths), computed once per path (kept in the scene),
+    the curve limits of the new ones together."""
+    new: dict[int, tuple[_Scene, _Path]] = {}
+    for sc, path in scene_paths:
+        if id(path) not in sc.limits:
+            new.setdefault(id(path), (sc, path))
+    for (sc, path), limit in zip(new.values(), _curve_speed_limits([path for _, path in new.values()])):
+        slope = np.zeros(len(limit))
+        with np.errstate(invalid="ignore"):
+            slope[:-1] = (limit[1:] - limit[:-1]) / _CURVE_GRID_M
+        slope[~np.isfinite(slope)] = 0.0  # an unlimited path: np.interp gives inf, so does 0 * d + inf
+        lead, lead_speed = _lead(path, sc.forecast)
+        speed2 = lead_speed * lead_speed  # (as the tracker squares)
+        sc.limits[id(path)] = _PathLimits(limit, slope, lead, speed2)
+    return [sc.limits[id(path)] for sc, path in scene_paths]
 
 
 def _retime(jobs: Sequence[tuple[_Scene, _Family]]) -> list[np.ndarray]:
@@ -410,7 +499,7 @@ def _retime(jobs: Sequence[tuple[_Scene, _Family]]) -> list[np.ndarray]:
     scenes = [jobs[k][0] for k in order]
     fams = [jobs[k][1] for k in order]
     paths = [sc.path(centred=f.centred) for sc, f in zip(scenes, fams)]
-    limits = [sc.limits(path) for sc, path in zip(scenes, paths)]
+    limits = _path_limits(list(zip(scenes, paths)))
     # the curve limits of every path, one after the other, and each row's place in them
     tables: dict[int, int] = {}
     flat_limit: list[np.ndarray] = []
@@ -687,12 +776,14 @@ class _Keyframe:
         use_map: MapData | None,
         pose: np.ndarray,
         scorer: ScorerMode,
-        logged_states: SimulatedStates | None = None,
+        motion: _LoggedMotion | None = None,
     ) -> None:
-        """``logged_states``: ``simulate(logged[None], ego)``, when already known."""
+        """``motion``: the keyframe's row of :func:`_logged_motions`, when already known."""
         self.token, self.timestamp_ns, self.ego, self.logged = token, timestamp_ns, ego, logged
         self.forecast, self.map, self.pose, self.scorer = forecast, use_map, pose, scorer
-        scene = _Scene(ego, logged, forecast, use_map, pose, logged_states)
+        if motion is None:
+            motion = _logged_motions([ego], simulate(logged[None], ego))[0]
+        scene = _Scene(logged, forecast, use_map, pose, motion)
         self.scene = scene
         # (_decel_centre's path, moved onto the lane, is only built when the family is driven)
         self.families = [
@@ -703,6 +794,7 @@ class _Keyframe:
             _truncate(scene),
             _gap_keep(scene, CONSERVATIVE_FALLBACK_SCALES, FALLBACK_BLEND_S, fallback=True),
         ]
+        self.layout = _layout(tuple(fam.kind for fam in self.families))
 
     @cached_property
     def logged_progress_m(self) -> float:
@@ -730,21 +822,23 @@ def _choose_all(kfs: Sequence[_Keyframe]) -> list[StylePool]:
     """
     driven: list[list[np.ndarray | None]] = [[None] * len(kf.families) for kf in kfs]
     _drive(kfs, driven, first_round_only=True)
-    pools = [_pool(kf, poses) for kf, poses in zip(kfs, driven)]
-    first_rows = [_first_round_rows(kf) for kf in kfs]
+    poses = [_pool_poses(kf, d) for kf, d in zip(kfs, driven)]
+    first_rows = [kf.layout.first_round for kf in kfs]
     results = [
-        _spread(r, rows, len(pool))
-        for r, rows, pool in zip(_score(kfs, pools, first_rows), first_rows, pools)
+        _spread(r, rows, len(p)) for r, rows, p in zip(_score(kfs, poses, first_rows), first_rows, poses)
     ]
-    open_ = [k for k, kf in enumerate(kfs) if not _settled(kf, pools[k], results[k])]
+    open_ = [k for k, kf in enumerate(kfs) if not _settled(kf, results[k])]
     if open_:
         later = [kfs[k] for k in open_]
         _drive(later, [driven[k] for k in open_], first_round_only=False)
         for k in open_:
-            pools[k] = _pool(kfs[k], driven[k])
-        for k, r in zip(open_, _score(later, [pools[k] for k in open_], [None] * len(open_))):
+            poses[k] = _pool_poses(kfs[k], driven[k])
+        for k, r in zip(open_, _score(later, [poses[k] for k in open_], [None] * len(open_))):
             results[k] = r
-    return [_keep(kf, pool, _poses(pool), r) for kf, pool, r in zip(kfs, pools, results)]
+    # the features of every candidate, all keyframes' at once (row by row what features_dict computes)
+    features = trajectory_features(np.concatenate(poses)) if poses else np.zeros((0, len(FEATURE_NAMES)))
+    at = np.cumsum([0] + [len(p) for p in poses]).tolist()
+    return [_keep(kf, p, features[a:b], r) for kf, p, a, b, r in zip(kfs, poses, at[:-1], at[1:], results)]
 
 
 def _drive(
@@ -762,37 +856,35 @@ def _drive(
         driven[k][j] = poses
 
 
-def _pool(kf: _Keyframe, family_poses: Sequence[np.ndarray | None]) -> list[_Candidate]:
-    """The keyframe's candidates: the logged drive (normal), then every family's (all zero poses where the
-    family is not driven: such candidates are never scored, so never kept)."""
-    pool = [_Candidate(Style.NORMAL, "logged", {}, kf.logged)]
+def _pool_poses(kf: _Keyframe, family_poses: Sequence[np.ndarray | None]) -> np.ndarray:
+    """(N, 8, 3) the keyframe's candidates in :attr:`_Keyframe.layout` order: the logged drive (normal), then
+    every family's (all zero poses where the family is not driven: such candidates are never scored, so never
+    kept)."""
+    parts = [kf.logged[None]]
     for fam, fam_poses in zip(kf.families, family_poses):
-        pool += fam.candidates(np.zeros((len(fam), TRAJ_STEPS, 3)) if fam_poses is None else fam_poses)
-    return pool
+        parts.append(np.zeros((len(fam), TRAJ_STEPS, 3)) if fam_poses is None else fam_poses)
+    return np.concatenate(parts)
 
 
-def _poses(pool: Sequence[_Candidate]) -> np.ndarray:
-    return np.stack([c.poses for c in pool])  # (N, 8, 3)
-
-
-def _first_round_rows(kf: _Keyframe) -> np.ndarray:
-    """Where in the keyframe's pool the logged drive and the first-round families' candidates are."""
-    rows, at = [0], 1
-    for fam in kf.families:
-        if fam.first_round:
-            rows += range(at, at + len(fam))
-        at += len(fam)
-    return np.array(rows)
+def _candidate(kf: _Keyframe, row: int, poses: np.ndarray) -> _Candidate:
+    """Row ``row`` of the keyframe's pool ((N, 8, 3) ``poses``) as a candidate."""
+    j = int(kf.layout.family[row])
+    if j < 0:
+        return _Candidate(Style.NORMAL, "logged", {}, kf.logged)
+    fam = kf.families[j]
+    params = fam.params[int(kf.layout.member[row])]
+    return _Candidate(fam.style, fam.rule, params, poses[row], stage=fam.stage, fallback=fam.fallback)
 
 
 def _score(
-    kfs: Sequence[_Keyframe], pools: Sequence[list[_Candidate]], rows: Sequence[np.ndarray | None]
+    kfs: Sequence[_Keyframe], poses: Sequence[np.ndarray], rows: Sequence[np.ndarray | None]
 ) -> list[ScoreResult]:
-    """Score the candidates ``rows`` (None: all) of each keyframe's pool, every keyframe in one call. The whole
-    pool is simulated with them: a candidate's states round as they do when its whole pool is scored."""
+    """Score the candidates ``rows`` (None: all) of each keyframe's pool ((N, 8, 3) ``poses``), every keyframe
+    in one call. The whole pool is simulated with them: a candidate's states round as they do when its whole
+    pool is scored."""
     scenes = [
-        ScoringScene(_poses(pool), kf.ego, kf.forecast, kf.pose, kf.logged, kf.logged_progress_m, rows=r)
-        for kf, pool, r in zip(kfs, pools, rows)
+        ScoringScene(p, kf.ego, kf.forecast, kf.pose, kf.logged, kf.logged_progress_m, rows=r)
+        for kf, p, r in zip(kfs, poses, rows)
     ]
     return score_scenes(scenes, map=kfs[0].map if kfs else None)
 
@@ -821,44 +913,43 @@ def _spread(result: ScoreResult, rows: np.ndarray, n: int) -> ScoreResult:
     )
 
 
-def _settled(kf: _Keyframe, pool: Sequence[_Candidate], result: ScoreResult) -> bool:
+def _settled(kf: _Keyframe, result: ScoreResult) -> bool:
     """Whether the first round's scores (``result``, spread over the pool) decide what :func:`_keep` keeps: a
     comfortable regular aggressive candidate, a clean and comfortable stage-1 one, and, on a map with lanes, a
     lane near the candidates (DDC measured)."""
+    lay = kf.layout
     comfortable = result.comfort == 1.0
-    aggressive = np.array([c.style is Style.AGGRESSIVE and not c.fallback for c in pool])
-    stage_1 = np.array([c.stage == 1 and not c.fallback for c in pool])
+    regular = ~lay.fallback
     lanes_known = kf.map is None or not kf.map.lanes or not np.isnan(result.ddc).all()
     return bool(
-        (aggressive & comfortable).any() and (stage_1 & comfortable & _clean(result)).any() and lanes_known
+        (lay.aggressive & regular & comfortable).any()
+        and ((lay.stage == 1) & regular & comfortable & _clean(result)).any()
+        and lanes_known
     )
 
 
-def _keep(kf: _Keyframe, pool: list[_Candidate], poses: np.ndarray, result: ScoreResult) -> StylePool:
-    """The pool of one keyframe from its scored candidates ``pool`` ((N, 8, 3) ``poses``)."""
+def _keep(kf: _Keyframe, poses: np.ndarray, features: np.ndarray, result: ScoreResult) -> StylePool:
+    """The pool of one keyframe from its scored candidates ((N, 8, 3) ``poses``, their (N, 4)
+    ``trajectory_features``)."""
     token = kf.token
-    normal = pool[0]
-    features = trajectory_features(poses)  # (N, 4), row by row what features_dict computes
+    lay = kf.layout
     mean_speed = features[:, Feature.MEAN_SPEED_MPS]
     comfortable = result.comfort == 1.0
     clean = _clean(result)
-    is_agg = np.array([c.style is Style.AGGRESSIVE for c in pool])
-    is_con = np.array([c.style is Style.CONSERVATIVE for c in pool])
-    fallback = np.array([c.fallback for c in pool])
-    stage = np.array([c.stage for c in pool])
+    regular = ~lay.fallback
 
     # aggressive: a comfortable regular candidate, else the first comfortable fallback, else the mildest one
-    agg_ok = np.flatnonzero(is_agg & ~fallback & comfortable)
+    agg_ok = np.flatnonzero(lay.aggressive & regular & comfortable)
     if len(agg_ok):
         agg_idx = _pick(agg_ok, result, mean_speed)
     else:
-        fb = np.flatnonzero(is_agg & fallback)
+        fb = np.flatnonzero(lay.aggressive & lay.fallback)
         fb_ok = fb[comfortable[fb]]
         agg_idx = int(fb_ok[0]) if len(fb_ok) else int(fb[-1])
         log.info(
             "style pool %s: no aggressive candidate is comfortable; fallback scale %.2f",
             token,
-            pool[agg_idx].params["scale"],
+            _candidate(kf, agg_idx, poses).params["scale"],
         )
         if not len(fb_ok):
             log.info("style pool %s: even the mildest aggressive fallback fails comfort", token)  # (ComfortTally)
@@ -866,32 +957,32 @@ def _keep(kf: _Keyframe, pool: list[_Candidate], poses: np.ndarray, result: Scor
     # conservative: the first cascade stage with a clean comfortable candidate
     con_idx = -1
     for st in (1, 2, 3):
-        ok = np.flatnonzero(is_con & ~fallback & (stage == st) & comfortable & clean)
+        ok = np.flatnonzero(lay.conservative & regular & (lay.stage == st) & comfortable & clean)
         if len(ok):
             con_idx = _pick(ok, result, -mean_speed)
             break
     if con_idx < 0:
-        ok = np.flatnonzero(is_con & ~fallback & comfortable)
+        ok = np.flatnonzero(lay.conservative & regular & comfortable)
         if len(ok):
             con_idx = _pick(ok, result, -mean_speed)
             log.debug("style pool %s: no clean conservative candidate; best comfortable one kept", token)
         else:
-            fb = np.flatnonzero(is_con & fallback)
+            fb = np.flatnonzero(lay.conservative & lay.fallback)
             fb_ok = fb[comfortable[fb]]
             con_idx = int(fb_ok[0]) if len(fb_ok) else int(fb[-1])
             log.info("style pool %s: no conservative candidate is comfortable; fallback", token)
             if not len(fb_ok):
                 log.info("style pool %s: even the mildest conservative fallback fails comfort", token)
 
+    agg, con = _candidate(kf, agg_idx, poses), _candidate(kf, con_idx, poses)
     trajectories = (
-        _to_style_trajectory(pool[agg_idx], result.as_dict(agg_idx), features[agg_idx]),
-        _to_style_trajectory(normal, result.as_dict(0), features[0]),
-        _to_style_trajectory(pool[con_idx], result.as_dict(con_idx), features[con_idx]),
+        _to_style_trajectory(agg, result.as_dict(agg_idx), features[agg_idx]),
+        _to_style_trajectory(_candidate(kf, 0, poses), result.as_dict(0), features[0]),
+        _to_style_trajectory(con, result.as_dict(con_idx), features[con_idx]),
     )
     log.debug(
-        "style pool %s: aggressive %s %s, conservative %s %s",
-        token, pool[agg_idx].rule, pool[agg_idx].params, pool[con_idx].rule, pool[con_idx].params,
-    )  # fmt: skip
+        "style pool %s: aggressive %s %s, conservative %s %s", token, agg.rule, agg.params, con.rule, con.params
+    )
     return StylePool(kf.timestamp_ns, token, trajectories, scorer=str(kf.scorer))
 
 
@@ -936,18 +1027,17 @@ def style_pools_for_sequence(
             logged.append(global_to_local_se2(ego.world_pose_se2, future_poses))
         # the logged drives simulated together, one scene each (every row as simulate() gives it alone)
         logged_states = simulate_scenes(np.stack(logged), egos, np.arange(len(chunk) + 1))
-        kfs = []
-        for k, (i, ego) in enumerate(zip(chunk, egos)):
-            if oracle is not None:
-                forecast = oracle.forecast(i, range(i + 1, i + 1 + TRAJ_STEPS))
-            else:
-                forecast = causal_forecast(agents[i])
-            pose, sim = ego.world_pose_se2, logged_states.rows(slice(k, k + 1))
-            kfs.append(
-                _Keyframe(
-                    ego.token, int(ego.timestamp_ns), ego, logged[k], forecast, use_map, pose, mode, sim
-                )
+        motions = _logged_motions(egos, logged_states)
+        if oracle is not None:
+            forecasts = oracle.forecasts(chunk, TRAJ_STEPS)
+        else:
+            forecasts = causal_forecasts([agents[i] for i in chunk])
+        kfs = [
+            _Keyframe(
+                ego.token, int(ego.timestamp_ns), ego, logged[k], forecast, use_map, ego.world_pose_se2, mode, motion
             )
+            for k, (ego, forecast, motion) in enumerate(zip(egos, forecasts, motions))
+        ]
         for i, pool in zip(chunk, _choose_all(kfs)):
             out[i] = pool
     built = sum(p is not None for p in out)

@@ -11,7 +11,7 @@ import pytest
 from d3moe_logs import styles
 from d3moe_logs.contract import Style
 from d3moe_logs.geometry import global_to_local_se2, yaw_to_quat_wxyz
-from d3moe_logs.kinematics import FEATURE_NAMES
+from d3moe_logs.kinematics import FEATURE_NAMES, features_dict
 from d3moe_logs.maps import Lane, MapData, Polygon
 from d3moe_logs.records import Agents, EgoState, StylePool, encode
 from d3moe_logs.scoring import ScorerMode, causal_forecast, oracle_forecast, score_trajectories
@@ -269,10 +269,10 @@ def test_a_sequence_gives_each_keyframe_the_pool_it_gets_alone(monkeypatch: pyte
 
 def _pool_scoring_everything(kf: styles._Keyframe) -> StylePool:
     """The pool as it was made before the lazy cascade: every family driven, every candidate scored at once."""
-    pool = styles._pool(kf, styles._retime([(kf.scene, f) for f in kf.families]))
-    poses = styles._poses(pool)
+    poses = styles._pool_poses(kf, styles._retime([(kf.scene, f) for f in kf.families]))
     scene = ScoringScene(poses, kf.ego, kf.forecast, kf.pose, kf.logged, kf.logged_progress_m)
-    return styles._keep(kf, pool, poses, score_scenes([scene], map=kf.map)[0])
+    features = np.stack([[feats[name] for name in FEATURE_NAMES] for feats in map(features_dict, poses)])
+    return styles._keep(kf, poses, features, score_scenes([scene], map=kf.map)[0])
 
 
 def test_the_lazy_cascade_keeps_what_scoring_every_candidate_keeps() -> None:
@@ -327,3 +327,47 @@ def test_the_lazy_cascade_keeps_what_scoring_every_candidate_keeps() -> None:
         "truncate",
         "gap_keep_fallback",
     }
+
+
+def test_curve_speed_limits_of_many_paths_are_each_paths_own() -> None:
+    """The paths' curve limits are swept together, aligned at their ends; each must be, bit for bit, the
+    backward recursion run on that path alone (Python floats, as the definition reads)."""
+    rng = np.random.default_rng(3)
+    paths = []
+    for length in (0.4, 1.2, 7.0, 35.0, 120.0):  # a path too short for a curvature (inf), then longer ones
+        s = np.linspace(0.0, length, max(2, int(length)))
+        heading = np.cumsum(rng.normal(0.0, 0.05, len(s)))
+        xy = np.stack([np.cumsum(np.cos(heading)), np.cumsum(np.sin(heading))], axis=-1)
+        paths.append(styles._Path(s, xy, heading, float(s[-1]), False))
+    room2 = 2.0 * styles.CURVE_BRAKE_MPS2 * styles._CURVE_GRID_M
+    for path, got in zip(paths, styles._curve_speed_limits(paths)):
+        want = path.lateral_speed_limit().tolist()
+        for i in range(len(want) - 2, -1, -1):
+            want[i] = min(want[i], math.sqrt(want[i + 1] ** 2 + room2))
+        np.testing.assert_array_equal(got, np.array(want))
+    assert styles._curve_speed_limits([]) == []
+
+
+def test_the_pool_layout_names_each_candidates_family() -> None:
+    """Row 0 is the logged drive; every other row is a candidate of the family it names, with that family's
+    style, stage and fallback; the first round is the logged drive and the first-round families."""
+    egos, agents = sequence(straight(), n=10)
+    logged = global_to_local_se2(egos[0].world_pose_se2, np.stack([e.world_pose_se2 for e in egos[1:9]]))
+    forecast = oracle_forecast(agents[0], egos[0], list(zip(egos[1:9], agents[1:9])))
+    kf = styles._Keyframe("t", 0, egos[0], logged, forecast, None, egos[0].world_pose_se2, ScorerMode.ORACLE)
+    lay = kf.layout
+    assert len(lay.family) == 1 + sum(len(f) for f in kf.families)
+    assert (lay.family[0], lay.aggressive[0], lay.conservative[0]) == (-1, False, False)
+    first = [0]
+    for row in range(1, len(lay.family)):
+        fam = kf.families[lay.family[row]]
+        assert lay.member[row] == row - 1 - sum(len(f) for f in kf.families[: lay.family[row]])
+        assert lay.aggressive[row] == (fam.style is Style.AGGRESSIVE)
+        assert lay.conservative[row] == (fam.style is Style.CONSERVATIVE)
+        assert (lay.fallback[row], lay.stage[row]) == (fam.fallback, fam.stage)
+        if fam.first_round:
+            first.append(row)
+    assert lay.first_round.tolist() == first
+    assert {fam.rule for fam in kf.families} == {
+        "speed_scale", "speed_scale_fallback", "gap_keep", "decel_centre", "truncate", "gap_keep_fallback"
+    }  # fmt: skip

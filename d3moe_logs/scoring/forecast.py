@@ -12,6 +12,9 @@ Two builders, one per :class:`ScorerMode`:
   exists from its first to its last sighting, box size of its first sighting). For many keyframes of one log,
   :class:`OracleFrames` prepares every frame once and gives the same forecasts.
 
+:func:`causal_forecasts` and :meth:`OracleFrames.forecasts` work on all keyframes of a batch in one pass (the
+per-keyframe cost is numpy's call overhead, not the few boxes), bit for bit what one keyframe at a time gives.
+
 Agent velocities in :class:`~d3moe_logs.records.Agents` are read as ground velocities expressed in the ego
 frame of their keyframe (NAVSIM's annotations), so moving them between frames is a rotation only.
 """
@@ -93,6 +96,7 @@ class AgentForecast:
     ) -> AgentForecast:
         """A forecast whose class flags are derived from the class names."""
         names_t = tuple(names)
+        is_vehicle, is_static = _class_flags(names_t)
         return cls(
             boxes=boxes,
             velocities_mps=velocities_mps,
@@ -100,8 +104,8 @@ class AgentForecast:
             names=names_t,
             track_ids=tuple(track_ids),
             mode=mode,
-            is_vehicle=np.array([n == "vehicle" for n in names_t], dtype=bool),
-            is_static=np.array([is_static_class(n) for n in names_t], dtype=bool),
+            is_vehicle=is_vehicle,
+            is_static=is_static,
         )
 
     @classmethod
@@ -126,14 +130,30 @@ def _times_s() -> np.ndarray:
     return np.arange(SIM_STEPS, dtype=np.float64) * SIM_DT_S
 
 
+def _class_flags(names: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+    """(is_vehicle, is_static), (N,) bool each, of N class names (each distinct name classified once)."""
+    flags = {n: (n == "vehicle", is_static_class(n)) for n in set(names)}
+    vehicle = np.fromiter((flags[n][0] for n in names), dtype=bool, count=len(names))
+    static = np.fromiter((flags[n][1] for n in names), dtype=bool, count=len(names))
+    return vehicle, static
+
+
 def causal_forecast(agents: Agents) -> AgentForecast:
     """The current frame rolled out at constant velocity (static objects stay put), all valid for 4 s."""
-    n = len(agents)
+    return causal_forecasts([agents])[0]
+
+
+def causal_forecasts(frames: Sequence[Agents]) -> list[AgentForecast]:
+    """:func:`causal_forecast` of every frame, computed in one pass over all their boxes."""
+    counts = [len(a) for a in frames]
+    b = np.concatenate([np.zeros((0, 7)), *(a.boxes for a in frames)])  # (N, 7) every box, frame after frame
+    names = [n for a in frames for n in a.names]
+    track_ids = [t for a in frames for t in a.track_ids]
+    n = len(names)
     t = _times_s()  # (41,)
-    b = agents.boxes  # (A, 7)
-    static = np.array([is_static_class(nm) for nm in agents.names], dtype=bool)
-    vel = np.nan_to_num(agents.velocities_mps[:, :2])  # (A, 2)
-    vel[static] = 0.0
+    vehicle, static = _class_flags(names)
+    vel = np.nan_to_num(np.concatenate([np.zeros((0, 3)), *(a.velocities_mps for a in frames)])[:, :2])
+    vel[static] = 0.0  # (N, 2)
     boxes = np.empty((n, SIM_STEPS, len(ForecastColumn)))
     boxes[..., ForecastColumn.X] = b[:, None, BoxColumn.X] + vel[:, None, 0] * t[None, :]
     boxes[..., ForecastColumn.Y] = b[:, None, BoxColumn.Y] + vel[:, None, 1] * t[None, :]
@@ -141,14 +161,41 @@ def causal_forecast(agents: Agents) -> AgentForecast:
     boxes[..., ForecastColumn.LENGTH] = b[:, None, BoxColumn.LENGTH]
     boxes[..., ForecastColumn.WIDTH] = b[:, None, BoxColumn.WIDTH]
     velocities = np.broadcast_to(vel[:, None, :], (n, SIM_STEPS, 2)).copy()
-    return AgentForecast.build(
-        boxes,
-        velocities,
-        np.ones((n, SIM_STEPS), dtype=bool),
-        agents.names,
-        agents.track_ids,
-        ScorerMode.CAUSAL,
-    )
+    valid = np.ones((n, SIM_STEPS), dtype=bool)
+    return _split(boxes, velocities, valid, names, track_ids, vehicle, static, counts, ScorerMode.CAUSAL)
+
+
+def _split(
+    boxes: np.ndarray,
+    velocities: np.ndarray,
+    valid: np.ndarray,
+    names: Sequence[str],
+    track_ids: Sequence[str],
+    is_vehicle: np.ndarray,
+    is_static: np.ndarray,
+    counts: Sequence[int],
+    mode: ScorerMode,
+) -> list[AgentForecast]:
+    """The forecasts of consecutive blocks of ``counts`` agents (rows of the other arguments); each
+    forecast's arrays are views of its rows."""
+    out = []
+    a = 0
+    for count in counts:
+        rows = slice(a, a + count)
+        out.append(
+            AgentForecast(
+                boxes=boxes[rows],
+                velocities_mps=velocities[rows],
+                valid=valid[rows],
+                names=tuple(names[rows]),
+                track_ids=tuple(track_ids[rows]),
+                mode=mode,
+                is_vehicle=is_vehicle[rows],
+                is_static=is_static[rows],
+            )
+        )
+        a += count
+    return out
 
 
 def oracle_forecast(
@@ -173,93 +220,107 @@ def oracle_forecast(
 class OracleFrames:
     """The frames of a log, prepared for :func:`oracle_forecast` of many of its keyframes: each frame's
     boxes are deduplicated per track id and moved into the world once, not once per keyframe that sees them.
-    :meth:`forecast` gives exactly what :func:`oracle_forecast` gives for the same frames."""
+    :meth:`forecast` gives exactly what :func:`oracle_forecast` gives for the same frames; :meth:`forecasts`
+    gives many keyframes' forecasts in one pass."""
 
     def __init__(self, egos: Sequence[EgoState], agents: Sequence[Agents]) -> None:
         if len(egos) != len(agents):
             raise ValueError(f"{len(egos)} ego states but {len(agents)} agent frames")
-        self._times_ns = [int(e.timestamp_ns) for e in egos]
-        self._poses = [np.asarray(e.world_pose_se2, dtype=np.float64) for e in egos]
-        code_of: dict[str, int] = {}
-        self._track_ids: list[str] = []  # per code ("" for an untracked box)
-        # every kept box of the log, frame after frame (frame k: rows frame_start[k]:frame_start[k + 1])
-        codes: list[int] = []
-        world: list[np.ndarray] = []  # per frame (R_k, 5): x, y, yaw in the world, velocity in its ego frame
-        size: list[np.ndarray] = []  # per frame (R_k, 2): length, width
-        self._names: list[str] = []
-        counts: list[int] = []
-        for k, agents_k in enumerate(agents):
-            keep: list[int] = []
-            seen: set[str] = set()
-            for i, raw_id in enumerate(agents_k.track_ids):
-                tid = raw_id if raw_id else f"\x00untracked:{k}:{i}"
-                if tid in seen:
-                    log.debug("track %r appears twice at keyframe %d; keeping the first box", tid, k)
-                    continue
-                seen.add(tid)
-                if tid not in code_of:
-                    code_of[tid] = len(self._track_ids)
-                    self._track_ids.append("" if tid.startswith("\x00untracked:") else tid)
-                keep.append(i)
-                codes.append(code_of[tid])
-            counts.append(len(keep))
-            if not keep:
-                continue
-            rows = np.asarray(keep, dtype=np.int64)
-            b = agents_k.boxes
-            x0, y0, h0 = self._poses[k]
-            c, s = np.cos(h0), np.sin(h0)
-            px, py, ph = b[rows, BoxColumn.X], b[rows, BoxColumn.Y], b[rows, BoxColumn.YAW]
-            v = agents_k.velocities_mps[rows, :2]
-            world.append(
-                np.stack(
-                    [
-                        x0 + c * px - s * py,  # local_to_global_se2
-                        y0 + s * px + c * py,
-                        wrap_angle(ph + h0),
-                        np.nan_to_num(v[:, 0]),
-                        np.nan_to_num(v[:, 1]),
-                    ],
-                    axis=-1,
-                )
-            )
-            size.append(b[rows][:, [BoxColumn.LENGTH, BoxColumn.WIDTH]])
-            self._names += [agents_k.names[i] for i in keep]
-        self._counts = np.asarray(counts, dtype=np.int64)
+        self._times_ns = np.array([int(e.timestamp_ns) for e in egos], dtype=np.int64)  # (F,)
+        self._poses = np.array([e.world_pose_se2 for e in egos], dtype=np.float64).reshape(-1, 3)  # (F, 3)
+        # every box of the log, frame after frame
+        ids = [t for a in agents for t in a.track_ids]
+        frame = np.repeat(np.arange(len(agents)), np.array([len(a) for a in agents], dtype=np.int64))
+        # one code per track, numbered in order of first sighting; an untracked box (empty id) is a track of
+        # its own (a fresh object() is a key no other box shares)
+        code_of: dict[object, int] = {}
+        codes = np.fromiter(
+            (code_of.setdefault(t or object(), len(code_of)) for t in ids), np.int64, len(ids)
+        )
+        self._track_ids = np.array([t if isinstance(t, str) else "" for t in code_of], dtype=object)
+        # a track seen twice in one frame keeps its first box
+        _, first = np.unique(frame * len(code_of) + codes, return_index=True)
+        keep = np.zeros(len(ids), dtype=bool)
+        keep[first] = True
+        for r in np.flatnonzero(~keep).tolist():
+            log.debug("track %r appears twice at keyframe %d; keeping the first box", ids[r], frame[r])
+        # the kept boxes (frame k: rows frame_start[k]:frame_start[k + 1])
+        kept = np.flatnonzero(keep)
+        frame = frame[kept]
+        self._counts = np.bincount(frame, minlength=len(agents))
         self._frame_start = np.concatenate([[0], np.cumsum(self._counts)]).astype(np.int64)
-        self._codes = np.asarray(codes, dtype=np.int64)
-        self._world = np.concatenate(world) if world else np.zeros((0, 5))
-        self._size = np.concatenate(size) if size else np.zeros((0, 2))
-        self._is_vehicle = np.array([n == "vehicle" for n in self._names], dtype=bool)
-        self._is_static = np.array([is_static_class(n) for n in self._names], dtype=bool)
+        self._codes = codes[kept]
+        b = np.concatenate([np.zeros((0, 7)), *(a.boxes for a in agents)])[kept]
+        v = np.concatenate([np.zeros((0, 3)), *(a.velocities_mps for a in agents)])[kept]
+        heading = np.ascontiguousarray(self._poses[:, 2])
+        c, s, h0 = np.cos(heading)[frame], np.sin(heading)[frame], heading[frame]
+        x0, y0 = self._poses[frame, 0], self._poses[frame, 1]
+        px, py, ph = b[:, BoxColumn.X], b[:, BoxColumn.Y], b[:, BoxColumn.YAW]
+        # (R, 5): x, y, yaw in the world (local_to_global_se2), velocity in the ego frame of its keyframe
+        self._world = np.stack(
+            [
+                x0 + c * px - s * py,
+                y0 + s * px + c * py,
+                wrap_angle(ph + h0),
+                np.nan_to_num(v[:, 0]),
+                np.nan_to_num(v[:, 1]),
+            ],
+            axis=-1,
+        )
+        self._size = b[:, [BoxColumn.LENGTH, BoxColumn.WIDTH]]  # (R, 2)
+        self._names = np.array([n for a in agents for n in a.names], dtype=object)[kept]
+        self._is_vehicle, self._is_static = _class_flags(self._names.tolist())
 
     def forecast(self, now: int, future: Sequence[int]) -> AgentForecast:
         """:func:`oracle_forecast` of frame ``now`` with the frames ``future`` (indices into the log)."""
-        origin = self._poses[now]
-        frames = [k for k in [now, *future] if self._counts[k] > 0]
+        return self._forecasts([[now, *future]])[0]
+
+    def forecasts(self, nows: Sequence[int], horizon: int) -> list[AgentForecast]:
+        """``forecast(now, range(now + 1, now + 1 + horizon))`` of every frame ``now`` in ``nows``, bit for
+        bit, computed in one pass over all of them."""
+        return self._forecasts([[now, *range(now + 1, now + 1 + horizon)] for now in nows])
+
+    def _forecasts(self, windows: Sequence[Sequence[int]]) -> list[AgentForecast]:
+        """The forecast of each window of frames (its first frame the current one, then the future ones).
+
+        The windows' sightings go through one table: a track is a (window, track code) pair, so every
+        window keeps its own tracks in the order of their first sighting in it, and each track's samples and
+        arithmetic are the ones a window alone gives (padding a track's samples further changes nothing)."""
+        nows = np.array([w[0] for w in windows], dtype=np.int64)  # (W,)
+        frames = np.array([k for w in windows for k in w], dtype=np.int64)
+        window = np.repeat(np.arange(len(windows)), np.array([len(w) for w in windows], dtype=np.int64))
+        seen = self._counts[frames] > 0
+        frames, window = frames[seen], window[seen]  # the window's frames with boxes, in its order
         count = self._counts[frames]
         rows = np.repeat(self._frame_start[frames] - (np.cumsum(count) - count), count) + np.arange(
             count.sum()
         )
-        codes = self._codes[rows]
+        row_window = np.repeat(window, count)
         # tracks are numbered in order of first sighting, which also gives their size and class
-        _, first_row, code_rank = np.unique(codes, return_index=True, return_inverse=True)
-        order = np.argsort(first_row)
-        first_row = rows[first_row[order]]  # (n,) the first sighting of each track (a row of the log)
+        key = row_window * len(self._track_ids) + self._codes[rows]
+        _, first, key_rank = np.unique(key, return_index=True, return_inverse=True)
+        order = np.argsort(first)
+        first = first[order]
+        first_row = rows[first]  # (n,) the first sighting of each track (a row of the log)
         track = np.empty(len(order), dtype=np.int64)
         track[order] = np.arange(len(order))
-        track = track[code_rank.reshape(-1)]
+        track = track[key_rank.reshape(-1)]
         n = len(first_row)
         t = _times_s()
         boxes = np.zeros((n, SIM_STEPS, len(ForecastColumn)))
         velocities = np.zeros((n, SIM_STEPS, 2))
         valid = np.zeros((n, SIM_STEPS), dtype=bool)
         if n:
-            t0 = self._times_ns[now]
-            times = [(self._times_ns[k] - t0) * 1e-9 for k in frames]
-            turns = [(np.cos(d), np.sin(d)) for d in (float(self._poses[k][2] - origin[2]) for k in frames)]
+            # each frame's time and heading relative to its window's current frame, then the sightings
+            now = nows[window]
+            times = (self._times_ns[frames] - self._times_ns[now]) * 1e-9
+            turn = self._poses[frames, 2] - self._poses[now, 2]
+            origin = self._poses[nows[row_window]]
             samples = _sightings_in_frame(
-                origin, self._world[rows], np.repeat(times, count), np.repeat(np.array(turns), count, axis=0)
+                origin,
+                self._world[rows],
+                np.repeat(times, count),
+                np.repeat(np.stack([np.cos(turn), np.sin(turn)], axis=-1), count, axis=0),
             )
             srt = np.lexsort((samples[:, 0], track))  # by track, then time (stable: frame order breaks ties)
             samples, track = samples[srt], track[srt]
@@ -285,28 +346,29 @@ class OracleFrames:
             boxes[:, :, ForecastColumn.WIDTH] = self._size[first_row, 1][:, None]
         static = self._is_static[first_row]
         velocities[static] = 0.0  # static objects do not move (their logged jitter is not motion)
-        return AgentForecast(
-            boxes=boxes,
-            velocities_mps=velocities,
-            valid=valid,
-            names=tuple(self._names[r] for r in first_row.tolist()),
-            track_ids=tuple(self._track_ids[c] for c in self._codes[first_row].tolist()),
-            mode=ScorerMode.ORACLE,
-            is_vehicle=self._is_vehicle[first_row],
-            is_static=static,
+        return _split(
+            boxes,
+            velocities,
+            valid,
+            self._names[first_row].tolist(),
+            self._track_ids[self._codes[first_row]].tolist(),
+            self._is_vehicle[first_row],
+            static,
+            np.bincount(row_window[first], minlength=len(windows)).tolist(),
+            ScorerMode.ORACLE,
         )
 
 
 def _sightings_in_frame(
     origin: np.ndarray, world: np.ndarray, time_s: np.ndarray, turn: np.ndarray
 ) -> np.ndarray:
-    """(R, 6) rows (time, x, y, yaw, vx, vy) in ``origin``'s frame of (R, 5) ``world`` sightings (x, y, yaw
-    in the world, then the velocity in the ego frame of their keyframe), taken at ``time_s`` (R,) from a
-    keyframe turned by ``turn`` (R, 2: cos, sin) from the origin's heading: :func:`global_to_local_se2` of
-    the poses, the velocities rotated."""
+    """(R, 6) rows (time, x, y, yaw, vx, vy) in the frame of their ``origin`` (R, 3: x, y, heading in the
+    world) of (R, 5) ``world`` sightings (x, y, yaw in the world, then the velocity in the ego frame of their
+    keyframe), taken at ``time_s`` (R,) from a keyframe turned by ``turn`` (R, 2: cos, sin) from the origin's
+    heading: :func:`global_to_local_se2` of the poses, the velocities rotated."""
     cd, sd = turn[:, 0], turn[:, 1]
     wx, wy, wh, vx, vy = world.T
-    ox, oy, oh = np.asarray(origin, dtype=np.float64)
+    ox, oy, oh = origin.T
     oc, os_ = np.cos(oh), np.sin(oh)
     dx, dy = wx - ox, wy - oy  # global_to_local_se2
     return np.stack(
@@ -339,18 +401,21 @@ def _interp_rows(x: np.ndarray, xp: np.ndarray, fp: np.ndarray, count: np.ndarra
     j = np.full((n, len(x)), -1, dtype=np.int64)  # (n, X) last sample at or before x
     for k in range(width):
         j += xp[:, k : k + 1] <= x
-    rows = np.arange(n)[:, None]
-    j0 = np.maximum(j, 0)  # (j < width)
-    j1 = np.minimum(j0 + 1, width - 1)
-    x0, x1 = xp[rows, j0][..., None], xp[rows, j1][..., None]  # (n, X, 1)
-    y0, y1 = fp[rows, j0], fp[rows, j1]  # (n, X, C)
-    xx = x[None, :, None]
-    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-        out = (y1 - y0) / (x1 - x0) * (xx - x0) + y0
-    out = np.where(x0 == xx, y0, out)
     last = (count - 1)[:, None]
-    out = np.where((j >= last)[..., None], fp[rows, last], out)
-    out = np.where((j < 0)[..., None], fp[:, :1], out)
+    start = np.clip(j, 0, last)  # (n, X) the sample of x's segment, or the end sample beyond either end
+    at = (np.arange(n) * width)[:, None] + start  # (n, X) into the (n * S) samples, row after row
+    xs = xp.reshape(-1)
+    fs = np.ascontiguousarray(fp).reshape(n * width, -1)
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        # numpy's slope of segment k, (f[k + 1] - f[k]) / (x[k + 1] - x[k]); a row's last one is never used
+        slope = np.zeros_like(fs)
+        slope[:-1] = (fs[1:] - fs[:-1]) / (xs[1:] - xs[:-1])[:, None]
+        x0, y0 = xs[at], np.take(fs, at, axis=0)  # (n, X), (n, X, C)
+        out = np.take(slope, at, axis=0)
+        out *= (x - x0)[..., None]
+        out += y0  # slope * (x - x0) + y0
+    # numpy's sample cases: before the first sample, at or after the last, exactly at a sample
+    np.copyto(out, y0, where=((j < 0) | (j >= last) | (x0 == x))[..., None])
     nan = np.isnan(out)
     if nan.any():
         for a, col in zip(*np.nonzero(nan.any(axis=1))):  # numpy retries the other end on a NaN
@@ -363,6 +428,7 @@ __all__ = [
     "ForecastColumn",
     "ScorerMode",
     "causal_forecast",
+    "causal_forecasts",
     "is_static_class",
     "OracleFrames",
     "oracle_forecast",

@@ -58,7 +58,12 @@ from d3moe_logs.scoring import (
 )
 from d3moe_logs.scoring.constants import EGO_FRONT_LENGTH_M, EGO_HALF_WIDTH_M, SIM_DT_S
 from d3moe_logs.scoring.forecast import OracleFrames, causal_forecasts
-from d3moe_logs.scoring.paths import Polyline, lane_reference_path_in_ego_frame, segment_lengths
+from d3moe_logs.scoring.paths import (
+    Polyline,
+    lane_reference_path_in_ego_frame,
+    lane_reference_paths_in_ego_frame,
+    segment_lengths,
+)
 from d3moe_logs.scoring.pdm import ScoringScene, raw_progress_of_states, score_scenes
 from d3moe_logs.scoring.simulate import SimulatedStates, simulate_scenes, smoothstep
 
@@ -1032,6 +1037,13 @@ def style_pools_for_sequence(
             forecasts = oracle.forecasts(chunk, TRAJ_STEPS)
         else:
             forecasts = causal_forecasts([agents[i] for i in chunk])
+        if use_map is not None and use_map.lanes:
+            # the keyframes' lanes all at once: each _Scene then finds its own in the memo
+            lane_reference_paths_in_ego_frame(
+                use_map,
+                np.stack([ego.world_pose_se2 for ego in egos]),
+                [local_to_global_se2(ego.world_pose_se2, future)[:, :2] for ego, future in zip(egos, logged)],
+            )
         kfs = [
             _Keyframe(
                 ego.token, int(ego.timestamp_ns), ego, logged[k], forecast, use_map, ego.world_pose_se2, mode, motion

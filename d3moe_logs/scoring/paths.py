@@ -17,7 +17,7 @@ from functools import cached_property
 
 import numpy as np
 
-from d3moe_logs.geometry import transform_points_2d, wrap_angle
+from d3moe_logs.geometry import wrap_angle
 from d3moe_logs.maps import Lane, MapData
 from d3moe_logs.scoring.constants import (
     EGO_REAR_AXLE_TO_CENTER_M,
@@ -101,6 +101,38 @@ class Polyline:
         if cum[-1] < 1e-3:
             return None
         return cls(pts, cum)
+
+    @classmethod
+    def from_runs(cls, points: np.ndarray, counts: np.ndarray) -> list[Polyline | None]:
+        """:meth:`from_points` of each run of ``counts`` (K,) consecutive points of (N, 2) ``points``, bit for
+        bit, in one pass; where some point is not finite, a run has fewer than two points or some segment is
+        too short to keep, run by run (the points to drop change the segments)."""
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        n = np.asarray(counts, dtype=np.int64)
+        if len(n) <= 1:
+            return [cls.from_points(pts)] if len(n) else []
+        ends = np.cumsum(n)
+        seg = np.zeros(0)
+        regular = bool(n.min() >= 2 and np.isfinite(pts).all())
+        if regular:
+            seg = segment_lengths(pts)  # (N - 1,): each run's segments, and the K - 1 steps between runs
+            inner = np.ones(len(seg), dtype=bool)
+            inner[ends[:-1] - 1] = False
+            seg = seg[inner]
+            regular = bool((seg > _MIN_SEGMENT_M).all())
+        if not regular:
+            return [cls.from_points(pts[b - m : b]) for b, m in zip(ends.tolist(), n.tolist())]
+        # every run's arc lengths as from_points sums them: a row each, 0 then its segments, summed along the
+        # row (np.cumsum adds one element after the other, so each row's sums are its run's own cumsum)
+        rows = np.zeros((len(n), int(n.max())))
+        run = np.repeat(np.arange(len(n)), n - 1)
+        rows[run, np.arange(len(seg)) - np.repeat(ends - n - np.arange(len(n)), n - 1) + 1] = seg
+        cum = np.cumsum(rows, axis=1)
+        long = cum[np.arange(len(n)), n - 1] >= 1e-3
+        return [
+            cls(pts[b - m : b], cum[k, :m]) if ok else None
+            for k, (b, m, ok) in enumerate(zip(ends.tolist(), n.tolist(), long.tolist()))
+        ]
 
     @property
     def length_m(self) -> float:
@@ -360,12 +392,6 @@ class Polyline:
         seg = np.minimum(np.maximum(seg, 0), len(self.points) - 2)
         return np.stack([x, y], axis=-1), self.segment_headings[seg]
 
-    def to_frame(self, origin_se2: np.ndarray) -> Polyline:
-        """The same polyline expressed in the SE(2) frame ``origin_se2`` (world -> ego)."""
-        out = Polyline.from_points(transform_points_2d(origin_se2, self.points))
-        assert out is not None
-        return out
-
 
 _GRIDS: weakref.WeakKeyDictionary[Polyline, dict[float, SegmentGrid]] = weakref.WeakKeyDictionary()
 
@@ -620,6 +646,29 @@ class LaneIndex:
         heading = np.concatenate([line.segment_headings for line in lines])
         return a, d, len2, heading, np.cumsum(count) - count, count
 
+    @cached_property
+    def segment_start_m(self) -> np.ndarray:
+        """(S,) the arc length along its lane at the start of each of :attr:`segments`."""
+        lines = [line for line in self.lines if line is not None]
+        return np.concatenate([line.cumulative_m[:-1] for line in lines]) if lines else np.zeros(0)
+
+    @cached_property
+    def lengths_m(self) -> tuple[float, ...]:
+        """(L,) the length of each lane's polyline (0 without one)."""
+        return tuple(0.0 if line is None else line.length_m for line in self.lines)
+
+    @cached_property
+    def successor_options(self) -> tuple[list[int], ...]:
+        """(L,) per lane the indices of its successors that are in the map and have a polyline, in order."""
+        return tuple(
+            [
+                self.by_id[sid]
+                for sid in lane.successors
+                if sid in self.by_id and self.lines[self.by_id[sid]] is not None
+            ]
+            for lane in self.lanes
+        )
+
     def near(self, bbox: tuple[float, float, float, float], margin_m: float = 0.0) -> np.ndarray:
         """Indices of lanes whose bounding box (grown by half the lane width + margin) touches ``bbox``."""
         if len(self.lanes) == 0:
@@ -660,65 +709,199 @@ def lane_index(map_data: MapData) -> LaneIndex:
     return idx
 
 
-def _ego_lane(index: LaneIndex, point: np.ndarray, heading: float) -> int | None:
-    near = index.near((point[0], point[1], point[0], point[1]), margin_m=LANE_SEARCH_LATERAL_MARGIN_M)
-    a, d, len2, seg_heading, first_seg, n_seg = index.segments
-    near = near[n_seg[near] > 0]
-    if len(near) == 0:
-        return None
-    # Polyline.project of the point onto each nearby lane, all lanes in one pass (the same arithmetic)
-    count = n_seg[near]
-    bounds = np.cumsum(count) - count  # each lane's first entry
-    segs = np.repeat(first_seg[near] - bounds, count) + np.arange(int(count.sum()))
-    dx, dy = d[segs, 0], d[segs, 1]
-    rel_x, rel_y = point[0] - a[segs, 0], point[1] - a[segs, 1]
-    u = np.minimum(np.maximum((rel_x * dx + rel_y * dy) / len2[segs], 0.0), 1.0)
+def _first_argmin(values: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """Per run of ``counts`` (G,) consecutive entries (each at least one) of non-negative (N,) ``values``, the
+    index in ``values`` of the run's first least entry: ``np.argmin`` of each run, a NaN counting as least."""
+    n = np.asarray(counts, dtype=np.int64)
+    if len(n) == 0:
+        return np.zeros(0, dtype=np.int64)
+    starts = np.cumsum(n) - n
+    if (n == n[0]).all():  # runs of one length: the rows of one array
+        return np.argmin(values.reshape(len(n), int(n[0])), axis=1) + starts
+    v = np.where(np.isnan(values), -np.inf, values)
+    least = np.minimum.reduceat(v, starts)
+    at = np.flatnonzero(v == np.repeat(least, n))
+    run = np.repeat(np.arange(len(n)), n)[at]
+    first = np.ones(len(at), dtype=bool)
+    first[1:] = run[1:] != run[:-1]
+    return at[first]
+
+
+def _run_means(values: np.ndarray, counts: Sequence[int]) -> np.ndarray:
+    """(G,) ``np.mean`` of each run of ``counts`` consecutive (N,) ``values``: the runs of one length as the
+    rows of one array (``mean(axis=1)`` sums each row as ``np.mean`` sums it alone)."""
+    n = np.asarray(counts, dtype=np.int64)
+    out = np.empty(len(n))
+    starts = np.cumsum(n) - n
+    for m in np.unique(n).tolist():
+        runs = np.flatnonzero(n == m)
+        out[runs] = values[starts[runs][:, None] + np.arange(m)].mean(axis=1)
+    return out
+
+
+def _project_each(
+    index: LaneIndex, points: np.ndarray, lanes: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each of (P, 2) ``points`` projected onto its lane of ``lanes`` (P,) (each with a polyline), all in one
+    pass: (arc length, signed lateral offset, nearest segment in :attr:`LaneIndex.segments`), (P,) each --
+    ``Polyline._project_dense``'s arithmetic against every segment of the lane."""
+    a, d, len2, _, first_seg, n_seg = index.segments
+    count = n_seg[lanes]
+    seg = np.repeat(first_seg[lanes] - (np.cumsum(count) - count), count) + np.arange(int(count.sum()))
+    dx, dy = d[seg, 0], d[seg, 1]
+    rel_x = np.repeat(points[:, 0], count) - a[seg, 0]
+    rel_y = np.repeat(points[:, 1], count) - a[seg, 1]
+    u = np.minimum(np.maximum((rel_x * dx + rel_y * dy) / len2[seg], 0.0), 1.0)
     off_x, off_y = rel_x - u * dx, rel_y - u * dy
     dist2 = off_x * off_x + off_y * off_y
-    # per lane its first nearest segment (np.argmin's, NaN included)
-    first = np.array(
-        [lo + int(np.argmin(dist2[lo : lo + n])) for lo, n in zip(bounds.tolist(), count.tolist())]
+    best = _first_argmin(dist2, count)
+    nearest = seg[best]
+    s = index.segment_start_m[nearest] + u[best] * np.sqrt(len2[nearest])
+    cross = dx[best] * off_y[best] - dy[best] * off_x[best]
+    return s, np.sign(cross) * np.sqrt(dist2[best]), nearest
+
+
+def _project_groups(
+    index: LaneIndex, groups: Sequence[np.ndarray], lanes: Sequence[int]
+) -> tuple[np.ndarray, np.ndarray]:
+    """(arc length, signed lateral offset) of the points of each (R_g, 2) group of ``groups`` on its lane of
+    ``lanes``, groups after groups: ``index.lines[lane].project(group)``'s. The groups it projects in its
+    dense pass are projected that way lane by lane, all the points bound for one lane at once (each point's
+    answer is its own); the others by it."""
+    counts = np.array([len(g) for g in groups], dtype=np.int64)
+    lane_of = np.asarray(lanes, dtype=np.int64)
+    pts = np.concatenate(groups) if len(groups) else np.zeros((0, 2))
+    dense = counts * index.segments[5][lane_of] <= _DENSE_PROJECT_ELEMENTS
+    if len(lane_of) and dense.all() and (lane_of == lane_of[0]).all():  # all onto one lane
+        line = index.lines[lanes[0]]
+        assert line is not None
+        s, lat, _ = line._project_dense(pts)
+        return s, lat
+    s, lat = np.empty(len(pts)), np.empty(len(pts))
+    lane_of_point = np.repeat(np.where(dense, lane_of, -1), counts)  # -1: its group is left to project
+    for lane in np.unique(lane_of[dense]).tolist():
+        line = index.lines[lane]
+        assert line is not None
+        at = np.flatnonzero(lane_of_point == lane)
+        s[at], lat[at], _ = line._project_dense(pts[at])
+    ends = np.cumsum(counts)
+    for g in np.flatnonzero(~dense).tolist():
+        line = index.lines[lanes[g]]
+        assert line is not None
+        lo, hi = int(ends[g] - counts[g]), int(ends[g])
+        s[lo:hi], lat[lo:hi], _ = line.project(pts[lo:hi])
+    return s, lat
+
+
+def _ego_lanes(index: LaneIndex, centres: np.ndarray, headings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The ego's lane (see :func:`lane_reference_path`) for each of (K, 2) footprint ``centres`` with
+    ``headings`` (K,), all at once: (K,) its index, -1 where there is none, and (K,) the centre's arc length
+    along it (``Polyline.project``'s).
+
+    Every centre is projected onto each lane near it in one pass; among the lanes close and aligned enough
+    the one with the least (lateral offset, heading difference, lane index) is its lane. The projection onto
+    that lane is the one ``Polyline.project`` makes of the centre (the same arithmetic, for lanes it projects
+    onto in its dense pass), so its arc length comes with it."""
+    k_of, lanes = np.nonzero(
+        index.near_mask(np.concatenate([centres, centres], axis=1), LANE_SEARCH_LATERAL_MARGIN_M)
+        & (index.segments[5] > 0)
     )
-    cross = dx[first] * off_y[first] - dy[first] * off_x[first]
-    lat = np.abs(np.sign(cross) * np.sqrt(dist2[first]))
-    dh = np.abs(wrap_angle(heading - seg_heading[segs[first]]))
-    best: tuple[float, float, int] | None = None
-    for i, lat_i, dh_i in zip(near.tolist(), lat.tolist(), dh.tolist()):
-        if (
-            lat_i > index.lanes[i].width_m / 2.0 + LANE_SEARCH_LATERAL_MARGIN_M
-            or dh_i > LANE_SEARCH_MAX_HEADING_RAD
-        ):
-            continue
-        key = (lat_i, dh_i, i)
-        if best is None or key < best:
-            best = key
-    return None if best is None else best[2]
+    s, lat, seg = _project_each(index, centres[k_of], lanes)
+    lat = np.abs(lat)
+    dh = np.abs(wrap_angle(headings[k_of] - index.segments[3][seg]))
+    ok = np.flatnonzero(
+        (lat <= index.half_widths[lanes] + LANE_SEARCH_LATERAL_MARGIN_M) & (dh <= LANE_SEARCH_MAX_HEADING_RAD)
+    )
+    # per centre its first entry in (centre, lateral offset, heading difference, lane) order
+    order = ok[np.lexsort((lanes[ok], dh[ok], lat[ok], k_of[ok]))]
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = k_of[order[1:]] != k_of[order[:-1]]
+    chosen = order[first]
+    lane = np.full(len(centres), -1, dtype=np.int64)
+    lane[k_of[chosen]] = lanes[chosen]
+    s0 = np.zeros(len(centres))
+    s0[k_of[chosen]] = s[chosen]
+    # a lane too long for project's dense pass: as project finds it
+    for k in np.flatnonzero((lane >= 0) & (index.segments[5][lane] > _DENSE_PROJECT_ELEMENTS)).tolist():
+        line = index.lines[lane[k]]
+        assert line is not None
+        s0[k] = line.project(centres[k][None])[0][0]
+    return lane, s0
 
 
-def _pick_successor(
-    index: LaneIndex, current: int, options: list[int], reference_xy: np.ndarray | None
-) -> int:
-    if len(options) == 1:
-        return options[0]
-    if reference_xy is not None and len(reference_xy):
-        costs = []
-        for j in options:
-            line = index.lines[j]
-            if line is None:
-                costs.append(np.inf)
-                continue
-            _, lat, _ = line.project(reference_xy)
-            costs.append(float(np.mean(np.abs(lat))))
-        return options[int(np.argmin(costs))]
-    cur = index.lines[current]
-    end_heading = float(cur.segment_headings[-1]) if cur is not None else 0.0
-    turns = []
-    for j in options:
-        line = index.lines[j]
-        turns.append(
-            np.inf if line is None else abs(float(wrap_angle(line.segment_headings[0] - end_heading)))
-        )
-    return options[int(np.argmin(turns))]
+def _successor_walks(
+    index: LaneIndex, starts: Sequence[int], ahead_m: Sequence[float], references: Sequence[np.ndarray | None]
+) -> list[list[int]]:
+    """The chain of lanes :func:`lane_reference_path` follows from each start lane (``ahead_m`` of it left
+    before the ego): successor after successor until ``REFERENCE_LANE_LENGTH_M`` lie ahead, at each fork the
+    one nearest (mean lateral offset) to the points of the (R, 2) reference (world) not passed yet -- those
+    projecting onto the end of every lane so far --, else the straightest one. All walks step together: the
+    projections of one step are made in one pass."""
+    chains = [[s] for s in starts]
+    ahead = list(ahead_m)
+    # the reference points not passed yet (none: no reference)
+    left = [np.zeros((0, 2)) if r is None else np.asarray(r, dtype=np.float64) for r in references]
+    walking = list(range(len(chains)))
+    while walking:
+        options = {}
+        for k in walking:
+            if ahead[k] < REFERENCE_LANE_LENGTH_M:
+                found = [j for j in index.successor_options[chains[k][-1]] if j not in chains[k]]
+                if found:
+                    options[k] = found
+        walking = list(options)
+        with_ref = [k for k in walking if len(left[k])]
+        if with_ref:
+            s_ref, _ = _project_groups(index, [left[k] for k in with_ref], [chains[k][-1] for k in with_ref])
+            at = 0
+            for k in with_ref:
+                n = len(left[k])
+                left[k] = left[k][s_ref[at : at + n] >= index.lengths_m[chains[k][-1]] - 1e-6]
+                at += n
+        forks = [k for k in walking if len(options[k]) > 1]
+        if forks:
+            picked = _pick_successors(
+                index, [chains[k][-1] for k in forks], [options[k] for k in forks], [left[k] for k in forks]
+            )
+            for k, nxt in zip(forks, picked):
+                options[k] = [nxt]
+        for k in walking:
+            chains[k].append(options[k][0])
+            ahead[k] += index.lengths_m[options[k][0]]
+    return chains
+
+
+def _pick_successors(
+    index: LaneIndex,
+    currents: Sequence[int],
+    options: Sequence[list[int]],
+    references: Sequence[np.ndarray],
+) -> list[int]:
+    """At each fork (lane ``currents[f]``, its successors ``options[f]``, two or more) the successor
+    :func:`_successor_walks` takes: the first with the least mean absolute lateral offset of the (R, 2)
+    reference points left, or where none are, the first least turning from the lane's last segment onto its
+    first."""
+    by_ref = [f for f, r in enumerate(references) if len(r)]
+    by_turn = [f for f, r in enumerate(references) if not len(r)]
+    picked = [0] * len(options)
+    if by_ref:
+        pairs = [(f, j) for f in by_ref for j in options[f]]
+        refs = [references[f] for f, _ in pairs]
+        _, lat = _project_groups(index, refs, [j for _, j in pairs])
+        costs = _run_means(np.abs(lat), [len(r) for r in refs])
+        best = _first_argmin(costs, np.array([len(options[f]) for f in by_ref]))
+        for f, i in zip(by_ref, best.tolist()):
+            picked[f] = pairs[i][1]
+    if by_turn:
+        heading = index.segments[3]
+        first_seg, n_seg = index.segments[4], index.segments[5]
+        nexts = np.array([j for f in by_turn for j in options[f]], dtype=np.int64)
+        ends = np.array([currents[f] for f in by_turn for _ in options[f]], dtype=np.int64)
+        turns = np.abs(wrap_angle(heading[first_seg[nexts]] - heading[first_seg[ends] + n_seg[ends] - 1]))
+        best = _first_argmin(turns, np.array([len(options[f]) for f in by_turn]))
+        for f, i in zip(by_turn, best.tolist()):
+            picked[f] = int(nexts[i])
+    return picked
 
 
 _LANE_PATH_MEMO_KEY = "scoring.lane_reference_path"
@@ -742,6 +925,11 @@ def _lane_path_memo(
     return entry
 
 
+def _unanswered(entries: Sequence[dict[str, object]], key: str) -> list[int]:
+    """Indices of the memo entries without ``key``, each entry once (a query asked twice in a batch)."""
+    return list({id(e): k for k, e in enumerate(entries) if key not in e}.values())
+
+
 def _read_only(line: Polyline) -> Polyline:
     line.points.setflags(write=False)
     line.cumulative_m.setflags(write=False)
@@ -758,69 +946,116 @@ def lane_reference_path(
     The last few answers are kept in the map's cache, and the path of every chain of lanes in its
     :class:`LaneIndex` (the polylines are read-only).
     """
-    entry = _lane_path_memo(map_data, world_pose_se2, reference_world_xy)
-    if "world" not in entry:
-        found = _lane_reference_path(map_data, world_pose_se2, reference_world_xy)
-        entry["world"] = None if found is None else (_read_only(found[0]), found[1])
-    return entry["world"]  # type: ignore[return-value]
+    pose = np.asarray(world_pose_se2, dtype=np.float64).reshape(1, 3)
+    return lane_reference_paths(map_data, pose, [reference_world_xy])[0]
+
+
+def lane_reference_paths(
+    map_data: MapData, world_poses_se2: np.ndarray, references: Sequence[np.ndarray | None]
+) -> list[tuple[Polyline, tuple[str, ...]] | None]:
+    """:func:`lane_reference_path` of each of (K, 3) poses with its reference of ``references`` (K: (R, 2)
+    world points or None), all in one pass, memoised likewise."""
+    poses = np.asarray(world_poses_se2, dtype=np.float64).reshape(-1, 3)
+    entries = [_lane_path_memo(map_data, pose, ref) for pose, ref in zip(poses, references)]
+    _answer_world(map_data, poses, references, entries)
+    return [e["world"] for e in entries]  # type: ignore[misc]
 
 
 def lane_reference_path_in_ego_frame(
     map_data: MapData, world_pose_se2: np.ndarray, *, reference_world_xy: np.ndarray | None = None
 ) -> Polyline | None:
     """:func:`lane_reference_path`'s polyline in the ego frame of ``world_pose_se2`` (memoised likewise)."""
-    entry = _lane_path_memo(map_data, world_pose_se2, reference_world_xy)
-    if "ego" not in entry:
-        found = lane_reference_path(map_data, world_pose_se2, reference_world_xy=reference_world_xy)
-        entry["ego"] = None if found is None else _read_only(found[0].to_frame(world_pose_se2))
-    return entry["ego"]  # type: ignore[return-value]
+    pose = np.asarray(world_pose_se2, dtype=np.float64).reshape(1, 3)
+    return lane_reference_paths_in_ego_frame(map_data, pose, [reference_world_xy])[0]
 
 
-def _lane_reference_path(
-    map_data: MapData, world_pose_se2: np.ndarray, reference_world_xy: np.ndarray | None
-) -> tuple[Polyline, tuple[str, ...]] | None:
-    index = lane_index(map_data)
-    x, y, h = (float(v) for v in np.asarray(world_pose_se2, dtype=np.float64))
-    centre = np.array([x + EGO_REAR_AXLE_TO_CENTER_M * np.cos(h), y + EGO_REAR_AXLE_TO_CENTER_M * np.sin(h)])
-    start = _ego_lane(index, centre, h)
-    if start is None:
-        return None
-    first_line = index.lines[start]
-    assert first_line is not None
-    s0, _, _ = first_line.project(centre[None])
-    chain = [start]
-    pieces = [first_line.points]
-    ahead = first_line.length_m - float(s0[0])
-    remaining_ref = reference_world_xy
-    while ahead < REFERENCE_LANE_LENGTH_M:
-        current = chain[-1]
-        options = [
-            index.by_id[sid]
-            for sid in index.lanes[current].successors
-            if sid in index.by_id
-            and index.by_id[sid] not in chain
-            and index.lines[index.by_id[sid]] is not None
-        ]
-        if not options:
-            break
-        if remaining_ref is not None and len(remaining_ref):
-            cur_line = index.lines[current]
-            assert cur_line is not None
-            s_ref, _, _ = cur_line.project(remaining_ref)
-            remaining_ref = remaining_ref[s_ref >= cur_line.length_m - 1e-6]
-        nxt = _pick_successor(index, current, options, remaining_ref)
-        line = index.lines[nxt]
-        assert line is not None
-        chain.append(nxt)
-        pieces.append(line.points)
-        ahead += line.length_m
-    key = tuple(chain)  # the path depends on the chain only: neighbouring keyframes share it
+def lane_reference_paths_in_ego_frame(
+    map_data: MapData, world_poses_se2: np.ndarray, references: Sequence[np.ndarray | None]
+) -> list[Polyline | None]:
+    """:func:`lane_reference_path_in_ego_frame` of each of (K, 3) poses with its reference of ``references``
+    (K: (R, 2) world points or None), all in one pass: bit for bit the polylines of one query at a time, in
+    the same memo entries (so a later query of one keyframe finds its answer)."""
+    poses = np.asarray(world_poses_se2, dtype=np.float64).reshape(-1, 3)
+    entries = [_lane_path_memo(map_data, pose, ref) for pose, ref in zip(poses, references)]
+    todo = _unanswered(entries, "ego")
+    if todo:
+        _answer_world(map_data, poses[todo], [references[k] for k in todo], [entries[k] for k in todo])
+        found = [(k, world[0]) for k in todo if (world := entries[k]["world"]) is not None]  # type: ignore[index]
+        for k in todo:
+            entries[k]["ego"] = None
+        framed = _in_ego_frames([line for _, line in found], poses[[k for k, _ in found]])
+        for (k, _), line in zip(found, framed):
+            entries[k]["ego"] = _read_only(line)
+    return [e["ego"] for e in entries]  # type: ignore[misc]
+
+
+def _answer_world(
+    map_data: MapData,
+    world_poses_se2: np.ndarray,
+    references: Sequence[np.ndarray | None],
+    entries: Sequence[dict[str, object]],
+) -> None:
+    """Fill the memo entries (K) of the (K, 3) poses without their :func:`lane_reference_path` answer."""
+    todo = _unanswered(entries, "world")
+    if todo:
+        found = _lane_reference_paths(
+            lane_index(map_data), world_poses_se2[todo], [references[k] for k in todo]
+        )
+        for k, answer in zip(todo, found):
+            entries[k]["world"] = answer
+
+
+def _lane_reference_paths(
+    index: LaneIndex, world_poses_se2: np.ndarray, references: Sequence[np.ndarray | None]
+) -> list[tuple[Polyline, tuple[str, ...]] | None]:
+    """:func:`lane_reference_path` of each of (K, 3) poses, not memoised: the ego lanes of all at once, their
+    successor walks stepping together."""
+    heading = world_poses_se2[:, 2]
+    centres = world_poses_se2[:, :2] + EGO_REAR_AXLE_TO_CENTER_M * np.stack(
+        [np.cos(heading), np.sin(heading)], axis=-1
+    )
+    start, s0 = _ego_lanes(index, centres, heading)
+    on_lane = np.flatnonzero(start >= 0).tolist()
+    chains = _successor_walks(
+        index,
+        start[on_lane].tolist(),
+        [index.lengths_m[start[k]] - float(s0[k]) for k in on_lane],
+        [references[k] for k in on_lane],
+    )
+    out: list[tuple[Polyline, tuple[str, ...]] | None] = [None] * len(world_poses_se2)
+    for k, chain in zip(on_lane, chains):
+        path = _chain_path(index, chain)
+        if path is not None:
+            out[k] = (path, tuple(index.lanes[i].id for i in chain))
+    return out
+
+
+def _chain_path(index: LaneIndex, chain: list[int]) -> Polyline | None:
+    """The extended centerline of a chain of lanes (each with a polyline), kept in the index: it depends on the
+    chain only, so neighbouring keyframes share it."""
+    key = tuple(chain)
     if key not in index.chain_paths:
-        path = Polyline.from_points(np.concatenate(pieces))
+        path = Polyline.from_points(
+            np.concatenate([line.points for i in chain if (line := index.lines[i]) is not None])
+        )
         if path is not None:
             path = _read_only(path.extended(back_m=PATH_BACK_EXTENSION_M, forward_m=PATH_FORWARD_EXTENSION_M))
         index.chain_paths[key] = path
-    found = index.chain_paths[key]
-    if found is None:
-        return None
-    return found, tuple(index.lanes[i].id for i in chain)
+    return index.chain_paths[key]
+
+
+def _in_ego_frames(lines: Sequence[Polyline], world_poses_se2: np.ndarray) -> list[Polyline]:
+    """Each world polyline in the SE(2) frame of its pose of (K, 3) ``world_poses_se2`` (world -> ego): what
+    ``transform_points_2d`` and :meth:`Polyline.from_points` make of each, all points at once."""
+    if not lines:
+        return []
+    counts = np.array([len(line.points) for line in lines], dtype=np.int64)
+    pts = np.concatenate([line.points for line in lines])
+    c = np.repeat(np.cos(world_poses_se2[:, 2]), counts)
+    s = np.repeat(np.sin(world_poses_se2[:, 2]), counts)
+    dx = pts[:, 0] - np.repeat(world_poses_se2[:, 0], counts)
+    dy = pts[:, 1] - np.repeat(world_poses_se2[:, 1], counts)
+    framed = Polyline.from_runs(np.stack([c * dx + s * dy, -s * dx + c * dy], axis=-1), counts)
+    out = [line for line in framed if line is not None]
+    assert len(out) == len(lines)
+    return out

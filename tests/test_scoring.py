@@ -713,3 +713,252 @@ def test_scoring_some_rows_gives_them_what_scoring_all_gives() -> None:
             assert (some.ep_normaliser_m, some.has_map) == (full.ep_normaliser_m, full.has_map)
     with pytest.raises(ValueError):
         score_scenes([ScoringScene(scenes[0].candidates, ego, forecast, rows=np.array([3, 2]))])
+
+
+# -- the batched scorer agrees with the plain, one-scene definitions ----------------------------------------
+def test_blockwise_products_of_stacked_inputs_and_placed_rows_equal_block_by_block() -> None:
+    """One stacked matmul per block size, and products of some rows only, give each row the bits of its own
+    block's product."""
+    from d3moe_logs.scoring.simulate import blockwise_matmul, min_jerk_operator
+
+    rng = np.random.default_rng(0)
+    op_flat = min_jerk_operator().reshape(-1, 11).T  # a transposed view, as the simulation uses it
+    for sizes in ([3, 0, 37, 1, 37, 36, 2, 37], [5], [0, 4, 0]):
+        row_start = np.concatenate([[0], np.cumsum(sizes)])
+        x = rng.normal(0.0, 10.0, (2, row_start[-1], 11))
+        want = np.zeros((2, row_start[-1], op_flat.shape[1]))
+        for c in range(2):
+            for lo, hi in zip(row_start[:-1], row_start[1:]):
+                if hi > lo:
+                    want[c, lo:hi] = x[c, lo:hi] @ op_flat
+        assert blockwise_matmul(x, op_flat, row_start).tobytes() == want.tobytes()
+        assert blockwise_matmul(x[1], op_flat, row_start).tobytes() == want[1].tobytes()
+        rows = np.flatnonzero(rng.random(row_start[-1]) < 0.5)
+        placed = blockwise_matmul(x[:, rows], op_flat, row_start, rows)
+        assert placed.tobytes() == want[:, rows].tobytes()
+
+
+def _pools(rng: np.random.Generator, sizes: list[int]) -> tuple[np.ndarray, list[EgoState], np.ndarray]:
+    """Stacked candidate pools of the given sizes, each with its own ego."""
+    cands, egos = [], []
+    for n in sizes:
+        v = float(rng.uniform(0.0, 15.0))
+        c = np.zeros((n, 8, 3))
+        c[:, :, 0] = v * rng.uniform(0.3, 1.5, (n, 1)) * T
+        c[:, :, 1] = rng.uniform(-0.6, 0.6, (n, 1)) * T**2
+        c[:, :, 2] = np.arctan2(2 * c[:, :, 1], np.maximum(c[:, :, 0], 1e-3))
+        cands.append(c)
+        egos.append(ego_state(v, accel=float(rng.uniform(-2.0, 2.0))))
+    return np.concatenate(cands), egos, np.concatenate([[0], np.cumsum(sizes)])
+
+
+def test_simulating_and_comfort_of_some_rows_equal_those_rows_of_all() -> None:
+    """The other candidates zeroed: the ones asked for get the bits they get among all of them."""
+    from dataclasses import fields
+
+    from d3moe_logs.scoring.simulate import simulate_scenes
+
+    rng = np.random.default_rng(1)
+    cands, egos, row_start = _pools(rng, [9, 0, 37, 1, 20])
+    every = simulate_scenes(cands, egos, row_start)
+    rows = np.flatnonzero(rng.random(len(cands)) < 0.4)
+    some = simulate_scenes(
+        np.where(np.isin(np.arange(len(cands)), rows)[:, None, None], cands, 0.0), egos, row_start, rows
+    )
+    for f in fields(SimulatedStates):
+        assert getattr(some, f.name).tobytes() == getattr(every, f.name)[rows].tobytes(), f.name
+    layout = metrics.SceneLayout(row_start, np.zeros(len(row_start), dtype=np.int64))
+    assert metrics.comfort(some, layout, rows).tobytes() == metrics.comfort(every, layout)[rows].tobytes()
+
+
+def _plain_progress(centres: np.ndarray, path: Polyline) -> np.ndarray:
+    s, _, _ = path.project(np.stack([centres[:, 0], centres[:, -1]], axis=1))
+    return np.clip(s[:, 1] - s[:, 0], 0.0, None)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_progress_of_scenes_equals_projecting_each_scene_alone(
+    seed: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """All scenes in one pass, each on its own path -- few points (every segment), many (the near ones,
+    then every segment for points far from those), no points -- as Polyline.project gives them."""
+    rng = np.random.default_rng(seed)
+    paths_ = _random_polylines(rng, 7)
+    sizes = [int(rng.choice([0, 1, 3, 40, 200])) for _ in paths_]
+    row_start = np.concatenate([[0], np.cumsum(sizes)])
+    centres = np.zeros((row_start[-1], 5, 2))
+    for k, path in enumerate(paths_):
+        rows = slice(row_start[k], row_start[k + 1])
+        anchors = path.points[rng.integers(0, len(path.points), (sizes[k], 5))]
+        centres[rows] = anchors + rng.normal(0.0, rng.choice([1.0, 30.0]), (sizes[k], 5, 2))
+        if sizes[k]:
+            centres[row_start[k], -1] += 500.0  # far from every segment near the others
+    for dense_below in (paths._DENSE_PROJECT_ELEMENTS, 0):
+        monkeypatch.setattr(metrics, "_DENSE_PROJECT_ELEMENTS", dense_below)
+        got = metrics.progress_of_scenes(centres, paths_, row_start)
+        want = np.concatenate(
+            [_plain_progress(centres[a:b], path) for path, a, b in zip(paths_, row_start[:-1], row_start[1:])]
+        )
+        assert got.tobytes() == want.tobytes()
+
+
+def _plain_lane_keeping(centres: np.ndarray, line: Polyline | None, inside: np.ndarray) -> np.ndarray:
+    """LK row by row: fails on 20 consecutive states off the centerline, states inside intersections skipped."""
+    if line is None:
+        return np.full(len(centres), np.nan)
+    off = ~line.near_mask(centres, 0.5)
+    out = np.ones(len(centres))
+    for i in range(len(centres)):
+        run = 0
+        for t in range(centres.shape[1]):
+            if inside[i, t]:
+                continue
+            run = run + 1 if off[i, t] else 0
+            if run >= 20:
+                out[i] = 0.0
+    return out
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_lane_keeping_of_scenes_equals_each_scene_alone(seed: int) -> None:
+    """Scenes with no centerline, no rows, centres far from theirs, drifting off it and coming back, and
+    intersections, all in one pass."""
+    rng = np.random.default_rng(seed)
+    lines = _random_polylines(rng, 6)
+    centerlines: list[Polyline | None] = [*lines, None]
+    sizes = [int(rng.choice([0, 1, 12])) for _ in centerlines]
+    row_start = np.concatenate([[0], np.cumsum(sizes)])
+    n_t = 41
+    centres = np.zeros((row_start[-1], n_t, 2))
+    for k in range(len(centerlines)):
+        base = lines[k % len(lines)]  # (the scene without a centerline drives along one too)
+        for i in range(row_start[k], row_start[k + 1]):
+            s = rng.uniform(0.0, base.length_m) + np.arange(n_t) * rng.uniform(0.0, 1.0)
+            pts, heading = base.interpolate(s)
+            drift = np.where(rng.random(n_t) < rng.uniform(0.0, 0.6), rng.uniform(0.2, 1.5), 0.1)
+            normal = np.stack([-np.sin(heading), np.cos(heading)], axis=-1)
+            centres[i] = pts + normal * drift[:, None] + (100.0 if rng.random() < 0.1 else 0.0)
+    inside = rng.random(centres.shape[:2]) < 0.15
+    got = metrics.lane_keeping_of_scenes(centres, centerlines, inside, row_start)
+    want = np.concatenate(
+        [
+            _plain_lane_keeping(centres[a:b], line, inside[a:b])
+            for line, a, b in zip(centerlines, row_start[:-1], row_start[1:])
+        ]
+    )
+    np.testing.assert_array_equal(got, want)
+    assert (want == 0.0).any() and (want == 1.0).any()
+
+
+def test_area_contains_is_shapely_intersects() -> None:
+    """Inside, outside, on the boundary (vertices, edges, a hole's), far away, NaN; cells learned on the way."""
+    import shapely
+    from shapely.geometry import MultiPolygon
+    from shapely.geometry import Polygon as SPolygon
+
+    from d3moe_logs.scoring.map_areas import Area
+
+    rng = np.random.default_rng(2)
+    ring = np.array([[0.0, 0.0], [40.0, 0.0], [40.0, 9.3], [20.0, 30.0], [0.0, 7.0]])
+    hole = np.array([[10.0, 2.0], [15.0, 2.0], [15.0, 6.0], [10.0, 6.0]])
+    geometry = MultiPolygon([SPolygon(ring, [hole]), SPolygon(ring[:3] + [50.0, 0.0])])
+    boundary = np.concatenate([ring, hole, (ring + np.roll(ring, 1, axis=0)) / 2.0])
+    for area in (Area(geometry), Area(SPolygon())):
+        for points in (
+            rng.uniform(-5.0, 95.0, (3000, 2)),
+            np.concatenate([boundary, [[1e6, 0.0], [np.nan, 1.0], [-np.inf, 0.0]]]),
+            rng.uniform(-5.0, 95.0, (3000, 2)),
+        ):
+            want = shapely.intersects_xy(area.geometry, points[:, 0], points[:, 1])
+            np.testing.assert_array_equal(area.contains(points), want)
+            m = len(points) // 3 * 3
+            np.testing.assert_array_equal(
+                area.contains(points[:m].reshape(-1, 3, 2)), want[:m].reshape(-1, 3)
+            )
+
+
+def test_aligned_lanes_equal_asking_the_lane_grid(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Curved two-way lanes, a crossing lane, headings along, against and across them: each cell either settles
+    the answer (yes or no) or the grid is asked, and the answers are the grid's."""
+    from d3moe_logs.scoring.map_areas import map_geometry
+
+    rng = np.random.default_rng(3)
+    s = np.linspace(0.0, 120.0, 60)
+    centre = np.stack([s, 8.0 * np.sin(s / 25.0)], axis=-1)
+    normal = np.stack([-np.gradient(centre[:, 1]), np.gradient(centre[:, 0])], axis=-1)
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    lanes = (
+        Lane("east", centre - 1.75 * normal, 3.5),
+        Lane("west", (centre + 1.75 * normal)[::-1], 3.5),
+        Lane("north", np.stack([np.full(30, 60.0), np.linspace(-30.0, 30.0, 30)], axis=-1), 3.0),
+    )
+    geom = map_geometry(MapData(lanes=lanes, name="two-way"))
+    anchors = np.concatenate([lane.centerline for lane in lanes])
+    points = anchors[rng.integers(0, len(anchors), 6000)] + rng.normal(0.0, 2.0, (6000, 2))
+    heading = rng.choice([0.0, np.pi, np.pi / 2.0], 6000) + rng.normal(0.0, 0.3, 6000)
+    grid = geom.lane_grid
+    p_idx, _, seg = grid.nearest_per_line(points, flat_ends=True)
+    want = np.zeros(len(points), dtype=bool)
+    want[p_idx[np.abs(wrap_angle(heading[p_idx] - grid.heading[seg])) < np.pi / 2.0]] = True
+    asked: list[int] = []
+    ask_grid = grid.nearest_per_line
+
+    def counting(pts: np.ndarray, *, flat_ends: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        asked.append(len(pts))
+        return ask_grid(pts, flat_ends=flat_ends)
+
+    monkeypatch.setattr(grid, "nearest_per_line", counting)
+    got = geom.aligned_lanes(points, heading)
+    np.testing.assert_array_equal(got, want)
+    assert 0 < sum(asked) < len(points)  # some settled by their cells, some asked
+    assert want.any() and not want.all()
+
+
+def test_distinct_rows_are_identical_states_of_one_scene() -> None:
+    from d3moe_logs.scoring.pdm import _distinct_rows
+
+    rng = np.random.default_rng(4)
+    cands, egos, _ = _pools(rng, [3])
+    # scene 0: rows 0, 1 and 3 alike; scene 1: rows 4 and 5 alike, and alike those of scene 0 (not twins)
+    states = simulate(cands, egos[0]).rows(np.array([0, 0, 1, 0, 0, 0, 2]))
+    scene_of_row = np.repeat([0, 1], [4, 3])
+    keep, twin_of = _distinct_rows(states, scene_of_row)
+    np.testing.assert_array_equal(keep, [0, 2, 4, 6])
+    np.testing.assert_array_equal(twin_of, [0, 0, 1, 0, 2, 2, 3])
+    # compared bit for bit: -0.0 is not 0.0
+    assert states.heading_rad[1, 0] == 0.0
+    states.heading_rad[1, 0] = -0.0
+    np.testing.assert_array_equal(_distinct_rows(states, scene_of_row)[0], [0, 1, 2, 4, 6])
+    empty, no_rows = _distinct_rows(states.rows(np.zeros(0, dtype=np.int64)), np.zeros(0, dtype=np.int64))
+    assert len(empty) == 0 and len(no_rows) == 0
+
+
+def test_scenes_far_from_the_lanes_or_on_a_map_without_lanes_score_as_alone() -> None:
+    """score_scenes on maps where some scenes have no lane nearby (DDC and LK absent there) or no lanes at all."""
+    from d3moe_logs.scoring.pdm import ScoringScene, score_scenes
+
+    rng = np.random.default_rng(5)
+    forecast = causal_forecast(_SCENE_AGENTS)
+    road = two_lane_road()
+    no_lanes = MapData(drivable=road.drivable, name="no lanes")
+    poses = [
+        np.zeros(3),
+        np.array([500.0, 40.0, 0.3]),
+        np.array([20.0, 3.5, 0.0]),
+        np.array([-90.0, 0.0, 0.0]),
+    ]
+    scenes = []
+    for pose, n in zip(poses, [6, 5, 0, 8]):
+        cand = np.zeros((n, 8, 3))
+        cand[:, :, 0] = 10.0 * rng.uniform(0.6, 1.3, (n, 1)) * T
+        cand[:, :, 1] = rng.uniform(-0.5, 0.5, (n, 1)) * T**2
+        scenes.append(ScoringScene(cand, ego_state(10.0), forecast, pose, cand[0] if n else None))
+    for map_data in (road, no_lanes):
+        for sc, got in zip(scenes, score_scenes(scenes, map=map_data)):
+            alone = score_trajectories(
+                sc.candidates, sc.ego, sc.forecast, map=map_data, world_pose_se2=sc.world_pose_se2,
+                reference_poses=sc.reference_poses,
+            )  # fmt: skip
+            for key in ("nc", "dac", "ddc", "lk", "ep", "ttc", "comfort", "pdms", "progress_m"):
+                assert np.array_equal(getattr(alone, key), getattr(got, key), equal_nan=True), key
+            assert alone.ep_normaliser_m == got.ep_normaliser_m

@@ -12,11 +12,14 @@ Here the drivable area is the union of the map's drivable polygons, its lanes (c
 lane width, flat ends) and its intersections. Our maps carry no route, so "a lane of the route" becomes "a
 lane whose direction at that point is within 90 degrees of the ego's heading": a footprint centre outside
 every lane that runs the ego's way is in oncoming traffic, as in NAVSIM. Points exactly on a polygon's
-boundary count as inside. Geometry is indexed once per :class:`~d3moe_logs.maps.MapData` and cached.
+boundary count as inside. Geometry is indexed once per :class:`~d3moe_logs.maps.MapData` and cached, with
+rasters that remember, cell by cell as the footprints reach them, where a cell alone settles a point's answer
+(:class:`Area`, :class:`AlignedLanes`).
 """
 
 from __future__ import annotations
 
+import math
 import weakref
 from dataclasses import dataclass
 from typing import Any
@@ -33,20 +36,170 @@ _ALIGNED_RAD = np.pi / 2.0
 # cells of the map's lane grid: smaller than a lane's half width, so a footprint centre meets fewer segments
 # that are out of its reach (registering each segment in more cells is paid once per map)
 _LANE_GRID_CELL_M = 1.0
+# cells of an Area's raster: most of the footprint centres of a log fall in few cells, so the cells are
+# classified as they are reached; a larger map gets larger cells
+_AREA_CELL_M = 0.5
+_AREA_MAX_CELLS = 1 << 22
+_AREA_CELL_MARGIN_M = 1e-6  # a cell is classified grown by this: no rounding of a point puts it outside
+_DISTANCE_MARGIN_M = 1e-6  # what AlignedLanes settles for a whole cell, it settles with these margins
+_ANGLE_MARGIN_RAD = 1e-9
+
+
+def _cells_of(
+    points: np.ndarray, origin: np.ndarray, cell_m: float, n_cells: tuple[int, int]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(the (P, 2) points in a raster of ``n_cells`` square cells from ``origin``, their cells' x and y
+    indices); a point's cell is ``floor((point - origin) / cell_m)`` (as SegmentGrid's)."""
+    cx = np.floor((points[:, 0] - origin[0]) / cell_m)
+    cy = np.floor((points[:, 1] - origin[1]) / cell_m)
+    p = np.flatnonzero((cx >= 0) & (cx < n_cells[0]) & (cy >= 0) & (cy < n_cells[1]))
+    return p, cx[p].astype(np.int64), cy[p].astype(np.int64)
+
+
+class Area:
+    """A shapely (multi)polygon prepared for many point queries: :meth:`contains` is
+    ``shapely.intersects_xy`` (points on the boundary are inside), only faster.
+
+    A raster of square cells over the area's bounds remembers which cells the area covers, which lie apart
+    from it and which straddle its boundary; a cell is classified when a point first falls in it. Only the
+    points in straddling cells are handed to shapely.
+    """
+
+    _UNKNOWN, _INSIDE, _OUTSIDE, _STRADDLING = 0, 1, 2, 3
+
+    def __init__(self, geometry: Any) -> None:
+        import shapely
+
+        shapely.prepare(geometry)
+        self.geometry = geometry
+        x0, y0, x1, y1 = (0.0, 0.0, 0.0, 0.0) if geometry.is_empty else shapely.bounds(geometry).tolist()
+        cell_m = max(_AREA_CELL_M, math.sqrt((x1 - x0 + 2.0) * (y1 - y0 + 2.0) / _AREA_MAX_CELLS))
+        # one cell of margin around the bounds: a point outside the raster lies outside the area
+        n_cells = (0, 0) if geometry.is_empty else (int((x1 - x0) / cell_m) + 3, int((y1 - y0) / cell_m) + 3)
+        self._cell_m = cell_m
+        self._origin = np.array([x0, y0]) - cell_m
+        self._state = np.zeros(n_cells, dtype=np.int8)  # (X, Y) _UNKNOWN ... _STRADDLING
+
+    def contains(self, points: np.ndarray) -> np.ndarray:
+        """(...) bool: which of the (..., 2) points lie in the area or on its boundary."""
+        import shapely
+
+        flat = points.reshape(-1, 2)
+        out = np.zeros(len(flat), dtype=bool)
+        in_raster, ix, iy = _cells_of(flat, self._origin, self._cell_m, self._state.shape)
+        state = self._state[ix, iy]
+        new = state == self._UNKNOWN
+        if new.any():
+            cx, cy = np.divmod(np.unique(ix[new] * self._state.shape[1] + iy[new]), self._state.shape[1])
+            lo_x = self._origin[0] + cx * self._cell_m - _AREA_CELL_MARGIN_M
+            lo_y = self._origin[1] + cy * self._cell_m - _AREA_CELL_MARGIN_M
+            side = self._cell_m + 2.0 * _AREA_CELL_MARGIN_M
+            boxes = shapely.box(lo_x, lo_y, lo_x + side, lo_y + side)
+            self._state[cx, cy] = np.where(
+                shapely.covers(self.geometry, boxes),
+                self._INSIDE,
+                np.where(shapely.disjoint(self.geometry, boxes), self._OUTSIDE, self._STRADDLING),
+            )
+            state = self._state[ix, iy]
+        out[in_raster[state == self._INSIDE]] = True
+        ask = in_raster[state == self._STRADDLING]
+        if len(ask):
+            out[ask] = shapely.intersects_xy(self.geometry, flat[ask, 0], flat[ask, 1])
+        return out.reshape(points.shape[:-1])
+
+
+class AlignedLanes:
+    """Whether a point lies in a lane that runs within 90 degrees of a heading, for many (point, heading)
+    pairs: what the lanes' grid says -- a lane holds the points within half its width of its centerline, flat
+    ends, and runs the way of its segment nearest to the point -- bit for bit, the grid asked only for the
+    points whose cell does not settle it.
+
+    A cell settles it where none of the segments the grid keeps in it runs within 90 degrees of the heading
+    (no), or all of them do and one of them alone holds the whole cell (yes): the grid tests a point against
+    its cell's segments only. The spread of those segments' directions, and whether one holds the whole cell,
+    are worked out for a cell when a point first falls in it, with margins no rounding can bridge.
+    """
+
+    def __init__(self, grid: SegmentGrid) -> None:
+        self.grid = grid
+        n = len(grid.cell_keys)  # the grid's cells that hold segments
+        self._known = np.zeros(n, dtype=bool)
+        self._mid = np.zeros(n)  # the middle of the cell's segment directions ...
+        self._half = np.zeros(n)  # ... and half their spread
+        self._held = np.zeros(n, dtype=bool)  # one segment holds every point of the cell
+
+    def __call__(self, points: np.ndarray, heading_rad: np.ndarray) -> np.ndarray:
+        """(P,) bool for the (P, 2) points (world frame) and their (P,) headings."""
+        g = self.grid
+        out = np.zeros(len(points), dtype=bool)
+        if len(g.cell_keys) == 0:
+            return out
+        p, ix, iy = _cells_of(points, g.origin, g.cell_m, (int(g.n_cells[0]), int(g.n_cells[1])))
+        key = ix * int(g.n_cells[1]) + iy
+        cell = np.minimum(np.searchsorted(g.cell_keys, key), len(g.cell_keys) - 1)
+        has = g.cell_keys[cell] == key  # (a point in a cell without segments is in no lane)
+        p, cell = p[has], cell[has]
+        new = np.unique(cell[~self._known[cell]])
+        if len(new):
+            self._learn(new)
+        off = np.abs(wrap_angle(heading_rad[p] - self._mid[cell]))  # the directions are off by off -+ half
+        yes = self._held[cell] & (off + self._half[cell] < _ALIGNED_RAD - _ANGLE_MARGIN_RAD)
+        no = off - self._half[cell] > _ALIGNED_RAD + _ANGLE_MARGIN_RAD
+        out[p[yes]] = True
+        ask = p[~yes & ~no]
+        if len(ask):
+            q, _, seg = g.nearest_per_line(points[ask], flat_ends=True)
+            aligned = np.abs(wrap_angle(heading_rad[ask[q]] - g.heading[seg])) < _ALIGNED_RAD
+            out[ask[q[aligned]]] = True
+        return out
+
+    def _learn(self, cells: np.ndarray) -> None:
+        """Work out the direction spread and "held whole" of the grid's cells ``cells`` (positions in its
+        ``cell_keys``)."""
+        g = self.grid
+        count = g.cell_end[cells] - g.cell_start[cells]  # >= 1
+        first = np.cumsum(count) - count
+        cell_e = np.repeat(np.arange(len(cells)), count)  # element e: cell cell_e against segment seg
+        seg = g.cell_segs[np.arange(len(cell_e)) + np.repeat(g.cell_start[cells] - first, count)]
+        heading = g.heading[seg]
+        spread = wrap_angle(heading - heading[first][cell_e])  # from the cell's first segment's direction
+        lo, hi = np.minimum.reduceat(spread, first), np.maximum.reduceat(spread, first)
+        self._mid[cells] = heading[first] + (lo + hi) / 2.0
+        self._half[cells] = (hi - lo) / 2.0
+        # held whole by a segment: every corner of the cell (grown by the margin) within the lane's half width
+        # less the margin, and inside a flat end by the margin -- both regions are convex
+        cx, cy = np.divmod(g.cell_keys[cells], int(g.n_cells[1]))
+        x0 = g.origin[0] + cx * g.cell_m - _DISTANCE_MARGIN_M
+        y0 = g.origin[1] + cy * g.cell_m - _DISTANCE_MARGIN_M
+        side = g.cell_m + 2.0 * _DISTANCE_MARGIN_M
+        corner_x = (x0[:, None] + np.array([0.0, side, side, 0.0]))[cell_e]  # (E, 4)
+        corner_y = (y0[:, None] + np.array([0.0, 0.0, side, side]))[cell_e]
+        ax, ay = g.a[seg, 0][:, None], g.a[seg, 1][:, None]
+        dx, dy = g.d[seg, 0][:, None], g.d[seg, 1][:, None]
+        length = np.sqrt(g.len2[seg])[:, None]
+        along = ((corner_x - ax) * dx + (corner_y - ay) * dy) / length  # (E, 4) m along the segment
+        u = np.clip(along / length, 0.0, 1.0)
+        dist = np.hypot(corner_x - ax - u * dx, corner_y - ay - u * dy)
+        radius = np.sqrt(g.radius2[g.line_of[seg]])[:, None]
+        holds = np.all(dist <= radius - _DISTANCE_MARGIN_M, axis=1)
+        holds &= ~g.first[seg] | np.all(along >= _DISTANCE_MARGIN_M, axis=1)
+        holds &= ~g.last[seg] | np.all(along <= length - _DISTANCE_MARGIN_M, axis=1)
+        self._held[cells] = np.logical_or.reduceat(holds, first)
+        self._known[cells] = True
 
 
 @dataclass(frozen=True, eq=False)
 class MapGeometry:
-    """Shapely geometry of one map (world frame), prepared for point queries, and its lane index."""
+    """The areas of one map (world frame), prepared for point queries, and its lane index."""
 
-    drivable: Any | None  # union of drivable areas, lane polygons and intersections
-    drivable_core: (
-        Any | None
-    )  # the drivable area shrunk by the ego's circumradius: a centre in it has all corners in
-    intersections: Any | None  # union of intersection polygons and lanes flagged in_intersection
+    drivable: Area | None  # union of drivable areas, lane polygons and intersections
+    drivable_core: Area | None  # the drivable area shrunk by the ego's circumradius: a centre in it has all
+    # corners in
+    intersections: Area | None  # union of intersection polygons and lanes flagged in_intersection
     lanes: LaneIndex
     lane_grid: SegmentGrid  # the lanes' centerlines, each with its half width as radius
     lane_of_line: np.ndarray  # (G,) the lane (index in ``lanes``) of each of the grid's lines
+    aligned_lanes: AlignedLanes  # "in a lane running this way", from ``lane_grid``
 
 
 _GEOMETRY: weakref.WeakKeyDictionary[MapData, MapGeometry] = weakref.WeakKeyDictionary()
@@ -56,7 +209,6 @@ def map_geometry(map_data: MapData) -> MapGeometry:
     geom = _GEOMETRY.get(map_data)
     if geom is not None:
         return geom
-    import shapely
     from shapely.geometry import LineString
     from shapely.geometry import Polygon as SPolygon
     from shapely.ops import unary_union
@@ -79,16 +231,18 @@ def map_geometry(map_data: MapData) -> MapGeometry:
     drivable = unary_union(all_drivable) if all_drivable else None
     core = drivable.buffer(-EGO_CIRCUMRADIUS_M - 1e-3) if drivable is not None else None
     intersections = unary_union(inter_parts + inter_lanes) if (inter_parts or inter_lanes) else None
-    for g in (drivable, core, intersections):
-        if g is not None:
-            shapely.prepare(g)
     lane_of_line = np.array([i for i, line in enumerate(index.lines) if line is not None], dtype=np.int64)
     grid = SegmentGrid(
         [index.lines[i] for i in lane_of_line],  # type: ignore[misc]
         [index.lanes[i].width_m / 2.0 for i in lane_of_line],
         cell_m=_LANE_GRID_CELL_M,
     )
-    geom = MapGeometry(drivable, core, intersections, index, grid, lane_of_line)
+    drivable_area, core_area, intersection_area = (
+        None if g is None else Area(g) for g in (drivable, core, intersections)
+    )
+    geom = MapGeometry(
+        drivable_area, core_area, intersection_area, index, grid, lane_of_line, AlignedLanes(grid)
+    )
     _GEOMETRY[map_data] = geom
     return geom
 
@@ -97,8 +251,9 @@ class EgoAreas:
     """Per candidate and state (N, 41): where the footprint is. ``has_*`` say which map layers exist nearby.
 
     ``non_drivable``, ``oncoming`` and the intersection flags are computed for every state (DAC, DDC and lane
-    keeping need them all). "In multiple lanes" only matters where a collision or a TTC hit is being judged,
-    so it is computed on demand for those (candidate, state) pairs by :meth:`multiple_lanes_at`.
+    keeping need them all); ``oncoming`` is False inside intersections, where DDC does not count the distance
+    driven. "In multiple lanes" only matters where a collision or a TTC hit is being judged, so it is computed
+    on demand for those (candidate, state) pairs by :meth:`multiple_lanes_at`.
 
     The candidates may belong to several scenes (:func:`ego_areas_of_scenes`): then ``world_pose_se2`` is
     (N, 3), one pose per candidate, ``lane_lines`` (S, G), one row of nearby lanes per scene, ``scene_of_row``
@@ -119,7 +274,7 @@ class EgoAreas:
         lanes: tuple[tuple[Polyline, float], ...],
         lane_grid: SegmentGrid | None = None,
         lane_lines: np.ndarray | None = None,
-        intersections: Any | None = None,
+        intersections: Area | None = None,
         scene_of_row: np.ndarray | None = None,
         scene_has_lanes: np.ndarray | None = None,
     ) -> None:
@@ -153,7 +308,7 @@ class EgoAreas:
             pose = self._pose if self._scene_of_row is None else self._pose[:, None]
             rears = _to_world(pose, np.stack([st.x_m, st.y_m], axis=-1))
             self._rear_in_intersection = (
-                _in_geometry(self._intersections, rears)
+                self._intersections.contains(rears)
                 if self._intersections is not None
                 else np.zeros(st.x_m.shape, dtype=bool)
             )
@@ -167,7 +322,7 @@ class EgoAreas:
         rears = _to_world(
             self._pose_of(n_idx), np.stack([st.x_m[n_idx, t_idx], st.y_m[n_idx, t_idx]], axis=-1)
         )
-        return _in_geometry(self._intersections, rears)
+        return self._intersections.contains(rears)
 
     def multiple_lanes_at(self, n_idx: np.ndarray, t_idx: np.ndarray | int) -> np.ndarray:
         """(P,) bool: at these (candidate, state) pairs, more than one lane holds a corner and none holds
@@ -201,14 +356,6 @@ class EgoAreas:
         n, t = self._states.x_m.shape
         nn, tt = np.meshgrid(np.arange(n), np.arange(t), indexing="ij")
         return self.multiple_lanes_at(nn.ravel(), tt.ravel()).reshape(n, t)
-
-
-def _in_geometry(geom: Any, points: np.ndarray) -> np.ndarray:
-    import shapely
-
-    flat = points.reshape(-1, 2)
-    inside = shapely.intersects_xy(geom, flat[:, 0], flat[:, 1])
-    return np.asarray(inside, dtype=bool).reshape(points.shape[:-1])
 
 
 def _to_world(pose: np.ndarray, xy: np.ndarray) -> np.ndarray:
@@ -246,48 +393,45 @@ def ego_areas_of_scenes(
     if geom.drivable is not None:
         # corners are tested only where the centre is not deep inside (within the circumradius of an edge)
         edge = (
-            ~_in_geometry(geom.drivable_core, centres)
-            if geom.drivable_core is not None
-            else np.ones(shape, bool)
+            ~geom.drivable_core.contains(centres) if geom.drivable_core is not None else np.ones(shape, bool)
         )
         if edge.any():
             pose_edge = pose_of_row if single else pose_of_row[np.nonzero(edge)[0]][:, None]
             corners = _to_world(
                 pose_edge, footprint_corners(states.x_m[edge], states.y_m[edge], states.heading_rad[edge])
             )
-            non_drivable[edge] = ~_in_geometry(geom.drivable, corners).all(axis=-1)
+            non_drivable[edge] = ~geom.drivable.contains(corners).all(axis=-1)
     if geom.intersections is not None:
-        centre_inter = _in_geometry(geom.intersections, centres)
+        centre_inter = geom.intersections.contains(centres)
     else:
         centre_inter = np.zeros(shape, dtype=bool)
 
     # the lanes near each scene's centres
     bounds = np.full((len(poses), 4), np.nan)  # (S, 4) xmin, ymin, xmax, ymax; NaN (near nothing): no rows
-    for k, (r0, r1) in enumerate(zip(row_start[:-1].tolist(), row_start[1:].tolist())):
-        if r1 > r0:
-            scene_centres = centres[r0:r1].reshape(-1, 2)
-            bounds[k, :2] = scene_centres.min(axis=0) - EGO_CIRCUMRADIUS_M
-            bounds[k, 2:] = scene_centres.max(axis=0) + EGO_CIRCUMRADIUS_M
+    sizes = np.diff(row_start)
+    if (sizes > 0).any():
+        flat = centres.reshape(-1, 2)
+        firsts = row_start[:-1][sizes > 0] * shape[1]
+        bounds[sizes > 0, :2] = np.minimum.reduceat(flat, firsts, axis=0) - EGO_CIRCUMRADIUS_M
+        bounds[sizes > 0, 2:] = np.maximum.reduceat(flat, firsts, axis=0) + EGO_CIRCUMRADIUS_M
     near_mask = geom.lanes.near_mask(bounds)  # (S, L)
     has_line = np.array([line is not None for line in geom.lanes.lines], dtype=bool)
     scene_has_lanes = (near_mask & has_line).any(axis=1)  # (S,)
     grid_lines = near_mask[:, geom.lane_of_line]  # (S, G) the grid's lines among each scene's nearby lanes
-    in_aligned_lane = np.zeros(shape, dtype=bool)
-    if scene_has_lanes.any():
-        # per (centre, lane) holding it: the lane's direction at its nearest segment. (Every lane holding a
-        # centre is among its scene's nearby lanes -- their boxes are grown by the circumradius -- so the
-        # whole grid is asked.)
-        p_idx, _, seg = geom.lane_grid.nearest_per_line(centres.reshape(-1, 2), flat_ends=True)
-        lane_heading = geom.lane_grid.heading[seg]
-        aligned = np.abs(wrap_angle(heading_w.reshape(-1)[p_idx] - lane_heading)) < _ALIGNED_RAD
-        in_aligned_lane.reshape(-1)[p_idx[aligned]] = True
+    # oncoming: outside intersections, in a scene with lanes nearby, the centre in no lane running its way
+    oncoming = ~centre_inter & scene_has_lanes[scene_of_row][:, None]
+    asked = np.flatnonzero(oncoming.reshape(-1))
+    if len(asked):
+        # (every lane holding a centre is among its scene's nearby lanes -- their boxes are grown by the
+        # circumradius -- so the whole grid is asked)
+        aligned = geom.aligned_lanes(centres.reshape(-1, 2)[asked], heading_w.reshape(-1)[asked])
+        oncoming.reshape(-1)[asked[aligned]] = False
     lanes: list[tuple[Polyline, float]] = []
     if single:
         for i in np.flatnonzero(near_mask[0]):
             line = geom.lanes.lines[int(i)]
             if line is not None:
                 lanes.append((line, geom.lanes.lanes[int(i)].width_m / 2.0))
-    oncoming = ~in_aligned_lane & scene_has_lanes[scene_of_row][:, None]
     return EgoAreas(
         non_drivable=np.asarray(non_drivable, dtype=bool),
         oncoming=oncoming,

@@ -46,7 +46,7 @@ from d3moe_logs.scoring.constants import (
 )
 from d3moe_logs.scoring.forecast import AgentForecast, ForecastColumn
 from d3moe_logs.scoring.map_areas import EgoAreas
-from d3moe_logs.scoring.paths import Polyline, SegmentGrid
+from d3moe_logs.scoring.paths import _DENSE_PROJECT_ELEMENTS, _PROJECT_MARGIN_M, Polyline
 from d3moe_logs.scoring.savgol import savgol_matrix
 from d3moe_logs.scoring.simulate import SimulatedStates, blockwise_matmul
 
@@ -61,6 +61,11 @@ class SceneLayout:
 
     row_start: np.ndarray  # (S + 1,) int64, starts at 0
     agent_start: np.ndarray  # (S + 1,) int64, starts at 0
+
+    @classmethod
+    def one_scene(cls, n_candidates: int, n_agents: int) -> SceneLayout:
+        """The layout of a single scene."""
+        return cls(np.array([0, n_candidates]), np.array([0, n_agents]))
 
     def __len__(self) -> int:
         return len(self.row_start) - 1
@@ -93,7 +98,7 @@ class ComfortCheck(IntEnum):
 
 
 def comfort_signals(
-    states: SimulatedStates, layout: SceneLayout | None = None
+    states: SimulatedStates, layout: SceneLayout | None = None, rows: np.ndarray | None = None
 ) -> dict[ComfortCheck, np.ndarray]:
     """The six filtered (N, 41) signals NAVSIM bounds (``pdm_comfort_metrics.py``).
 
@@ -102,6 +107,8 @@ def comfort_signals(
     ``r (omega^2 + alpha)`` to both components, and its bicycle model has no lateral acceleration at all, so
     its lateral-acceleration bound only ever sees the logged initial state. Here the lateral acceleration is
     the real centripetal one, so that bound is live. Filters, windows and the 8-decimal rounding are NAVSIM's.
+    ``rows``: the states are those of these candidates of the ``layout`` only (each filtered as it is among
+    all, :func:`~d3moe_logs.scoring.simulate.blockwise_matmul`).
     """
     n_t = states.x_m.shape[1]
     smooth = savgol_matrix(n_t, *ACCEL_SAVGOL).T
@@ -109,18 +116,26 @@ def comfort_signals(
     blocks = None if layout is None else layout.row_start
 
     def filtered(x: np.ndarray, m: np.ndarray) -> np.ndarray:
-        return np.round(blockwise_matmul(x, m, blocks), COMFORT_DECIMALS)
+        return np.round(blockwise_matmul(x, m, blocks, rows), COMFORT_DECIMALS)
 
     omega, alpha = states.yaw_rate_radps, states.yaw_accel_radps2
     d = EGO_REAR_AXLE_TO_CENTER_M
-    lon_c = filtered(states.lon_accel_mps2 - omega**2 * d, smooth)
-    lat_c = filtered(states.lat_accel_mps2 + alpha * d, smooth)
-    mag = filtered(np.hypot(states.lon_accel_mps2, states.lat_accel_mps2), smooth)
+    lon_c, lat_c, mag = filtered(
+        np.stack(
+            [
+                states.lon_accel_mps2 - omega**2 * d,
+                states.lat_accel_mps2 + alpha * d,
+                np.hypot(states.lon_accel_mps2, states.lat_accel_mps2),
+            ]
+        ),
+        smooth,
+    )
+    jerk, lon_jerk = filtered(np.stack([mag, lon_c]), deriv)
     return {
         ComfortCheck.LON_ACCEL: lon_c,
         ComfortCheck.LAT_ACCEL: lat_c,
-        ComfortCheck.JERK: filtered(mag, deriv),
-        ComfortCheck.LON_JERK: filtered(lon_c, deriv),
+        ComfortCheck.JERK: jerk,
+        ComfortCheck.LON_JERK: lon_jerk,
         ComfortCheck.YAW_ACCEL: np.round(alpha, COMFORT_DECIMALS),
         ComfortCheck.YAW_RATE: np.round(omega, COMFORT_DECIMALS),
     }
@@ -136,9 +151,11 @@ _BOUNDS: dict[ComfortCheck, tuple[float, float]] = {
 }
 
 
-def comfort_checks(states: SimulatedStates, layout: SceneLayout | None = None) -> np.ndarray:
+def comfort_checks(
+    states: SimulatedStates, layout: SceneLayout | None = None, rows: np.ndarray | None = None
+) -> np.ndarray:
     """(N, 6) bool: each bound held (strictly, as NAVSIM's ``_within_bound``) over all 41 states."""
-    signals = comfort_signals(states, layout)
+    signals = comfort_signals(states, layout, rows)
     out = np.zeros((len(states), len(ComfortCheck)), dtype=bool)
     for check, (lo, hi) in _BOUNDS.items():
         v = signals[check]
@@ -146,9 +163,11 @@ def comfort_checks(states: SimulatedStates, layout: SceneLayout | None = None) -
     return out
 
 
-def comfort(states: SimulatedStates, layout: SceneLayout | None = None) -> np.ndarray:
+def comfort(
+    states: SimulatedStates, layout: SceneLayout | None = None, rows: np.ndarray | None = None
+) -> np.ndarray:
     """(N,) 1.0 where all six bounds hold, else 0.0 (NAVSIM v1's C)."""
-    return np.asarray(comfort_checks(states, layout).all(axis=-1), dtype=np.float64)
+    return np.asarray(comfort_checks(states, layout, rows).all(axis=-1), dtype=np.float64)
 
 
 # -- oriented boxes ------------------------------------------------------------------------------------------
@@ -204,12 +223,13 @@ _PAIR_BUDGET = 1 << 21  # candidates x agents x states tested in one vectorised 
 class _PairFinder:
     """Finds the (candidate, agent, state) triples whose footprints intersect, for many states at once.
 
-    Broad phase, scene by scene: agents nowhere near the candidates' bounding box at a state are dropped, then
-    bounding circles in float32; the separating-axis test runs in float64 on the surviving triples only.
-    Invalid agent states are moved to infinity, so they need no mask.
+    Broad phase, all scenes in one pass: agents whose states all lie far from their scene's candidates are
+    dropped, then agents nowhere near the bounding box of the candidates at a state, then bounding circles in
+    float32; the separating-axis test runs in float64 on the surviving triples only. Invalid agent states are
+    moved to infinity, so they need no mask.
     """
 
-    def __init__(self, forecast: AgentForecast, layout: SceneLayout | None = None) -> None:
+    def __init__(self, forecast: AgentForecast, layout: SceneLayout) -> None:
         b = forecast.boxes  # (A, T, 5)
         self.boxes = b
         self.half_len = b[..., ForecastColumn.LENGTH] / 2.0  # (A, T)
@@ -218,6 +238,12 @@ class _PairFinder:
         self.reach2 = (self.reach**2).astype(np.float32)
         self.bx = np.where(forecast.valid, b[..., ForecastColumn.X], np.inf).astype(np.float32)
         self.by = np.where(forecast.valid, b[..., ForecastColumn.Y], np.inf).astype(np.float32)
+        # (A,) each agent's bounding box over its valid states and its largest reach
+        invalid = ~forecast.valid
+        self.x_lo, self.y_lo = self.bx.min(axis=1), self.by.min(axis=1)
+        self.x_hi = np.where(invalid, -np.inf, self.bx).max(axis=1, initial=-np.inf)
+        self.y_hi = np.where(invalid, -np.inf, self.by).max(axis=1, initial=-np.inf)
+        self.reach_max = self.reach.max(axis=1, initial=0.0)
         self.layout = layout
 
     def pairs(
@@ -234,24 +260,12 @@ class _PairFinder:
 
         ``cx, cy, h`` (N, J): the candidates' footprint centres and headings, column j tested against the
         agents at state ``t_agent[j]``; ``active`` (N, A) masks the pairs to consider, ``usable`` (N, J) the
-        (candidate, column) cells. ``rows`` are sorted.
+        (candidate, column) cells. ``rows`` are sorted. The triples come in no particular order.
         """
         empty = np.zeros(0, dtype=np.int64)
         if len(rows) == 0 or len(t_agent) == 0:
             return empty, empty, empty
-        if self.layout is None or len(self.layout) == 1:
-            found = [self._near(cx, cy, t_agent, active, rows, usable, 0, len(self.boxes))]
-        else:
-            cut = np.searchsorted(rows, self.layout.row_start).tolist()
-            agent_start = self.layout.agent_start.tolist()
-            found = [
-                self._near(cx, cy, t_agent, active, rows[cut[k] : cut[k + 1]], usable, a0, a1)
-                for k, (a0, a1) in enumerate(zip(agent_start[:-1], agent_start[1:]))
-                if cut[k + 1] > cut[k] and a1 > a0
-            ]
-        if not found:
-            return empty, empty, empty
-        n_idx, a_idx, j_idx = (np.concatenate(parts) for parts in zip(*found))
+        n_idx, a_idx, j_idx = self._near(cx, cy, t_agent, active, rows, usable)
         t_idx = t_agent[j_idx]
         boxes = self.boxes[a_idx, t_idx]
         hit = boxes_overlap(
@@ -269,36 +283,63 @@ class _PairFinder:
         active: np.ndarray,
         rows: np.ndarray,
         usable: np.ndarray | None,
-        a0: int,
-        a1: int,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The broad phase for candidates ``rows`` against agents ``a0:a1`` (one scene): the triples whose
+        """The broad phase for the candidates ``rows``, each against its own scene's agents: the triples whose
         bounding circles meet."""
         empty = np.zeros(0, dtype=np.int64)
+        layout = self.layout
+        # scene k's candidates: rows[row_cut[k]:row_cut[k + 1]]
+        row_cut = np.searchsorted(rows, layout.row_start)
+        n_rows = np.diff(row_cut)
+        # the bounding box of each scene's candidates at every column (scenes with candidates only)
         px, py = cx[rows], cy[rows]  # (R, J)
-        bx, by = self.bx[a0:a1, t_agent], self.by[a0:a1, t_agent]  # (A, J)
-        reach = self.reach[a0:a1, t_agent]
-        alive = (
-            (bx >= px.min(axis=0) - reach)
-            & (bx <= px.max(axis=0) + reach)
-            & (by >= py.min(axis=0) - reach)
-            & (by <= py.max(axis=0) + reach)
+        firsts = row_cut[:-1][n_rows > 0]
+        box_of_scene = np.cumsum(n_rows > 0) - 1  # (S,) the scene's row in the boxes below
+        lo_x, hi_x = np.minimum.reduceat(px, firsts, axis=0), np.maximum.reduceat(px, firsts, axis=0)
+        lo_y, hi_y = np.minimum.reduceat(py, firsts, axis=0), np.maximum.reduceat(py, firsts, axis=0)
+        agents = np.flatnonzero(n_rows[layout.scene_of_agent] > 0)  # (A',) the agents of those scenes
+        box = box_of_scene[layout.scene_of_agent[agents]]
+        # agents farther from the box of all columns than they reach at any state fail every column's test
+        r = self.reach_max[agents]
+        near = ~(
+            (self.x_lo[agents] > hi_x.max(axis=1)[box] + r)
+            | (self.x_hi[agents] < lo_x.min(axis=1)[box] - r)
+            | (self.y_lo[agents] > hi_y.max(axis=1)[box] + r)
+            | (self.y_hi[agents] < lo_y.min(axis=1)[box] - r)
         )
-        a_k, j_k = np.nonzero(alive)  # (K,) agent and column of each surviving (agent, column)
+        agents, box = agents[near], box[near]
+        bx, by = self.bx[agents][:, t_agent], self.by[agents][:, t_agent]  # (A', J)
+        reach = self.reach[agents][:, t_agent]
+        alive = (
+            (bx >= lo_x[box] - reach)
+            & (bx <= hi_x[box] + reach)
+            & (by >= lo_y[box] - reach)
+            & (by <= hi_y[box] + reach)
+        )
+        a_k, j_k = np.nonzero(alive)  # (K,) surviving (agent, column) pairs, agent as an index of ``agents``
         if len(a_k) == 0:
             return empty, empty, empty
-        b1 = px.astype(np.float32)[:, j_k] - bx[a_k, j_k][None]  # (R, K)
+        bx_k, by_k = bx[a_k, j_k], by[a_k, j_k]
+        a_k = agents[a_k]
+        reach2_k = self.reach2[a_k, t_agent[j_k]]
+        scene_k = layout.scene_of_agent[a_k]
+        # every surviving pair against every candidate of its scene: element e is (pair p_e, row rows[r_e])
+        count = n_rows[scene_k]
+        n_cols = len(t_agent)
+        j_e = np.repeat(j_k, count)
+        r_e = np.arange(len(j_e)) + np.repeat(row_cut[scene_k] - (np.cumsum(count) - count), count)
+        cell_e = r_e * n_cols + j_e  # (row, column) in the (R, J) arrays, flat
+        b1 = px.astype(np.float32).reshape(-1)[cell_e] - np.repeat(bx_k, count)
         np.square(b1, out=b1)
-        b2 = py.astype(np.float32)[:, j_k] - by[a_k, j_k][None]
+        b2 = py.astype(np.float32).reshape(-1)[cell_e] - np.repeat(by_k, count)
         np.square(b2, out=b2)
         b1 += b2
-        a_k += a0
-        m = b1 <= self.reach2[a_k, t_agent[j_k]][None]
-        m &= active[rows][:, a_k]
+        hit = np.flatnonzero(b1 <= np.repeat(reach2_k, count))
+        n_e, a_e, j_e = rows[r_e[hit]], np.repeat(a_k, count)[hit], j_e[hit]
+        keep = active.reshape(-1)[n_e * active.shape[1] + a_e]
         if usable is not None:
-            m &= usable[rows][:, j_k]
-        r_local, k_local = np.nonzero(m)
-        return rows[r_local], a_k[k_local], j_k[k_local]
+            keep &= usable.reshape(-1)[n_e * n_cols + j_e]
+        return n_e[keep], a_e[keep], j_e[keep]
 
 
 def _first_per_pair(n_idx: np.ndarray, a_idx: np.ndarray, j_idx: np.ndarray, n_agents: int) -> np.ndarray:
@@ -311,13 +352,11 @@ def _first_per_pair(n_idx: np.ndarray, a_idx: np.ndarray, j_idx: np.ndarray, n_a
     return order[first]
 
 
-def _columns_per_chunk(rows: np.ndarray, n_agents: int, layout: SceneLayout | None) -> int:
+def _columns_per_chunk(rows: np.ndarray, layout: SceneLayout) -> int:
     """How many states (columns) one broad-phase pass over the candidates ``rows`` takes, within
-    :data:`_PAIR_BUDGET` (the broad phase runs scene by scene: its largest scene's candidates count)."""
-    n_rows = (
-        len(rows) if layout is None or len(rows) == 0 else int(np.bincount(layout.scene_of_row[rows]).max())
-    )
-    return max(1, _PAIR_BUDGET // max(1, n_rows * n_agents))
+    :data:`_PAIR_BUDGET` (each candidate meets the agents of its own scene)."""
+    per_column = int(np.diff(layout.agent_start)[layout.scene_of_row[rows]].sum())
+    return max(1, _PAIR_BUDGET // max(1, per_column))
 
 
 def initially_overlapping(states: SimulatedStates, forecast: AgentForecast) -> np.ndarray:
@@ -340,15 +379,11 @@ def initially_overlapping(states: SimulatedStates, forecast: AgentForecast) -> n
 
 
 # -- NC ------------------------------------------------------------------------------------------------------
-def _pairs_to_consider(n: int, a: int, ignored: np.ndarray, layout: SceneLayout | None) -> np.ndarray:
-    """(N, A) bool: the (candidate, agent) pairs of one scene, less the ``ignored`` agents."""
-    active = np.ones((n, a), dtype=bool) if layout is None else layout.own_agents()
+def _pairs_to_consider(ignored: np.ndarray, layout: SceneLayout) -> np.ndarray:
+    """(N, A) bool: each candidate's pairs with the agents of its own scene, less the ``ignored`` agents."""
+    active = layout.own_agents()
     active[:, ignored] = False
     return active
-
-
-def _agents_per_scene(a: int, layout: SceneLayout | None) -> int:
-    return a if layout is None else int(np.diff(layout.agent_start).max())
 
 
 def no_at_fault_collision(
@@ -379,8 +414,8 @@ def no_at_fault_collision(
     first_time = np.full(n, np.inf)
     if a == 0 or n == 0:
         return nc, first_time
-    active = _pairs_to_consider(n, a, ignored, layout)  # False once a pair is ignored (initial, not-at-fault)
-    a_scene = _agents_per_scene(a, layout)
+    layout = SceneLayout.one_scene(n, a) if layout is None else layout
+    active = _pairs_to_consider(ignored, layout)  # False once a pair is ignored (initial, not-at-fault)
     static = forecast.is_static
     speeds = forecast.speeds_mps
     pair_score = np.where(static, NC_SCORE_STATIC, NC_SCORE_AGENT)
@@ -393,7 +428,7 @@ def no_at_fault_collision(
         rows = np.flatnonzero(nc > NC_SCORE_AGENT)  # a candidate at the lowest score cannot change any more
         if len(rows) == 0:
             break
-        ts = np.arange(t0, min(n_t, t0 + _columns_per_chunk(rows, a_scene, layout)))
+        ts = np.arange(t0, min(n_t, t0 + _columns_per_chunk(rows, layout)))
         t0 = int(ts[-1]) + 1
         n_idx, a_idx, j_idx = finder.pairs(cx[:, ts], cy[:, ts], h[:, ts], ts, active, rows)
         if len(n_idx) == 0:
@@ -457,8 +492,8 @@ def time_to_collision(
     n_states = max(0, n_t - int(offsets.max()))
     t_of = np.repeat(np.arange(n_states), len(offsets))  # (J,) column j: state t_of[j] pushed by k_of[j]
     k_of = np.tile(offsets, n_states)
-    active = _pairs_to_consider(n, a, ignored, layout)
-    a_scene = _agents_per_scene(a, layout)
+    layout = SceneLayout.one_scene(n, a) if layout is None else layout
+    active = _pairs_to_consider(ignored, layout)
     moving = states.speed_mps >= TTC_STOPPED_SPEED_MPS
     finder = _PairFinder(forecast, layout)
     heading = states.heading_rad
@@ -468,7 +503,7 @@ def time_to_collision(
         rows = np.flatnonzero(ttc > 0.0)  # a candidate already at 0 is settled
         if len(rows) == 0:
             break
-        js = np.arange(j0, min(n_cols, j0 + _columns_per_chunk(rows, a_scene, layout)))
+        js = np.arange(j0, min(n_cols, j0 + _columns_per_chunk(rows, layout)))
         j0 = int(js[-1]) + 1
         t, k = t_of[js], k_of[js]
         push = states.speed_mps[:, t] * k * SIM_DT_S  # (N, J)
@@ -502,6 +537,9 @@ def time_to_collision(
 
 
 # -- progress, lane keeping, direction, drivable area --------------------------------------------------------
+_NEAREST_CHUNK_ELEMENTS = 1 << 18  # points x segments tested at once by _nearest_segments
+
+
 def progress_along(states: SimulatedStates, path: Polyline) -> np.ndarray:
     """(N,) raw progress in m: arc length of the final minus the initial footprint centre projected on
     ``path``, clipped at 0 (``_calculate_progress``)."""
@@ -510,9 +548,103 @@ def progress_along(states: SimulatedStates, path: Polyline) -> np.ndarray:
 
 def progress_of_centres(centres: np.ndarray, path: Polyline) -> np.ndarray:
     """:func:`progress_along` from the (N, T, 2) footprint centres."""
-    ends = np.stack([centres[:, 0], centres[:, -1]], axis=1)  # (N, 2, 2)
-    s, _, _ = path.project(ends)
+    return progress_of_scenes(centres, [path], np.array([0, len(centres)]))
+
+
+def progress_of_scenes(centres: np.ndarray, paths: Sequence[Polyline], row_start: np.ndarray) -> np.ndarray:
+    """:func:`progress_of_centres` of several scenes at once: scene k owns the rows ``row_start[k]:row_start[k
+    + 1]`` of the (N, T, 2) centres and measures along ``paths[k]`` (its ego frame)."""
+    ends = np.stack([centres[:, 0], centres[:, -1]], axis=1).reshape(-1, 2)  # (2N, 2): each row's first, last
+    s = arc_lengths_on_paths(ends, paths, 2 * np.asarray(row_start)).reshape(-1, 2)
     return np.clip(s[:, 1] - s[:, 0], 0.0, None)
+
+
+def arc_lengths_on_paths(
+    points: np.ndarray, paths: Sequence[Polyline], point_start: np.ndarray
+) -> np.ndarray:
+    """(P,) the arc length of each of the (P, 2) points projected on its own polyline -- points
+    ``point_start[k]:point_start[k + 1]`` on ``paths[k]`` --, bit for bit :meth:`Polyline.project`'s, for all
+    polylines in one pass.
+
+    Each polyline's points are tested as ``project`` tests them (its thresholds): against every segment when
+    there are few points x segments, else against the segments near the points' bounding box first and, where
+    the nearest of those is farther than that margin, against every segment. The nearest segment is the first
+    one at the least distance, in the polyline's segment order. (A single polyline is its own ``project``.)
+    """
+    if len(points) == 0:
+        return np.zeros(0)
+    if len(paths) == 1:
+        return paths[0].project(points)[0]
+    n_paths = len(paths)
+    n_pts = np.diff(point_start)
+    n_seg = np.array([len(path.points) - 1 for path in paths], dtype=np.int64)
+    a = np.concatenate([path.points[:-1] for path in paths])  # (S, 2) every polyline's segments, in order
+    b = np.concatenate([path.points[1:] for path in paths])
+    d = b - a
+    len2 = np.einsum("sk,sk->s", d, d)  # (Polyline.project's own arithmetic, segment by segment)
+    start_m = np.concatenate([path.cumulative_m[:-1] for path in paths])  # arc length at each segment's start
+    path_of_seg = np.repeat(np.arange(n_paths), n_seg)
+    path_of_point = np.repeat(np.arange(n_paths), n_pts)
+    # the segments near each polyline's points: their bounding boxes meet the points' grown by the margin
+    lo = np.full((n_paths, 2), np.nan)
+    hi = np.full((n_paths, 2), np.nan)
+    with_points = n_pts > 0
+    if with_points.any():
+        firsts = point_start[:-1][with_points]
+        lo[with_points] = np.minimum.reduceat(points, firsts, axis=0) - _PROJECT_MARGIN_M
+        hi[with_points] = np.maximum.reduceat(points, firsts, axis=0) + _PROJECT_MARGIN_M
+    seg_lo = np.concatenate([path.segment_boxes[0] for path in paths])
+    seg_hi = np.concatenate([path.segment_boxes[1] for path in paths])
+    near = np.all((seg_hi >= np.repeat(lo, n_seg, axis=0)) & (seg_lo <= np.repeat(hi, n_seg, axis=0)), axis=1)
+    n_near = np.bincount(path_of_seg[near], minlength=n_paths)
+    every = (n_pts * n_seg <= _DENSE_PROJECT_ELEMENTS) | (n_near == 0) | (n_near == n_seg)  # (paths,)
+    segments = (path_of_seg, *np.ascontiguousarray(a.T), *np.ascontiguousarray(d.T), len2)
+    seg, u, dist2 = _nearest_segments(points, path_of_point, near | every[path_of_seg], segments)
+    again = np.flatnonzero(~every[path_of_point] & (np.sqrt(dist2) > _PROJECT_MARGIN_M))
+    if len(again):
+        everywhere = np.ones(len(a), dtype=bool)
+        seg[again], u[again], _ = _nearest_segments(points[again], path_of_point[again], everywhere, segments)
+    return start_m[seg] + u * np.sqrt(len2[seg])
+
+
+def _nearest_segments(
+    points: np.ndarray,
+    path_of_point: np.ndarray,
+    searched: np.ndarray,
+    segments: tuple[np.ndarray, ...],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(segment index, clipped projection parameter u, squared distance) of each of the (P, 2) points'
+    nearest segment among the ``searched`` (S,) segments of its own path (each point has at least one): the
+    first at the least distance, as np.argmin picks it. ``segments``: each segment's path, start (x, y),
+    direction (x, y) and squared length."""
+    path_of_seg, ax, ay, dx, dy, len2 = segments
+    segs = np.flatnonzero(searched)  # grouped by path, in order
+    n_searched = np.bincount(path_of_seg[segs], minlength=int(path_of_seg[-1]) + 1)
+    # (paths, W): each path's searched segments, padded with copies of its last one (never the first nearest)
+    width = int(n_searched[path_of_point].max())
+    first = (np.cumsum(n_searched) - n_searched)[:, None]
+    pick = first + np.minimum(np.arange(width), n_searched[:, None] - 1)
+    table = segs[np.clip(pick, 0, len(segs) - 1)]  # (the rows of paths without points are never read)
+    seg_out, u_out, dist2_out = (
+        np.zeros(len(points), dtype=np.int64),
+        np.zeros(len(points)),
+        np.zeros(len(points)),
+    )
+    step = max(1, _NEAREST_CHUNK_ELEMENTS // width)
+    for lo in range(0, len(points), step):
+        chunk = slice(lo, lo + step)
+        p, row = points[chunk], path_of_point[chunk]
+        rel_x = p[:, :1] - ax[table][row]  # (P, W)
+        rel_y = p[:, 1:] - ay[table][row]
+        dx_w, dy_w = dx[table][row], dy[table][row]
+        u = np.minimum(np.maximum((rel_x * dx_w + rel_y * dy_w) / len2[table][row], 0.0), 1.0)
+        off_x = rel_x - u * dx_w
+        off_y = rel_y - u * dy_w
+        dist2 = off_x * off_x + off_y * off_y
+        best = np.argmin(dist2, axis=1)
+        at = np.arange(len(p))
+        seg_out[chunk], u_out[chunk], dist2_out[chunk] = table[row, best], u[at, best], dist2[at, best]
+    return seg_out, u_out, dist2_out
 
 
 def lane_keeping(states: SimulatedStates, centerline: Polyline, areas: EgoAreas) -> np.ndarray:
@@ -526,7 +658,7 @@ def lane_keeping(states: SimulatedStates, centerline: Polyline, areas: EgoAreas)
 
 def lane_keeping_of_centres(centres: np.ndarray, centerline: Polyline, inside: np.ndarray) -> np.ndarray:
     """:func:`lane_keeping` from the (N, T, 2) footprint centres and (N, T) "in an intersection"."""
-    return _lane_keeping_of_exceed(~centerline.near_mask(centres, LANE_KEEPING_DEVIATION_M), inside)
+    return lane_keeping_of_scenes(centres, [centerline], inside, np.array([0, len(centres)]))
 
 
 def lane_keeping_of_scenes(
@@ -534,45 +666,73 @@ def lane_keeping_of_scenes(
 ) -> np.ndarray:
     """:func:`lane_keeping_of_centres` of several scenes at once: scene k owns the rows ``row_start[k]:row_start[k
     + 1]`` of the (N, T, 2) centres and is kept to ``centerlines[k]`` (ego frame); NaN for the rows of a scene
-    without one. The stretches of the centerlines near their scenes' centres share one grid, each seen by its
-    own scene's centres only (:class:`~d3moe_logs.scoring.paths.SegmentGrid` groups)."""
+    without one.
+
+    A centre is near its centerline when within 0.5 m of one of the segments near its scene's centres (no
+    other can be), all scenes in one pass. The centres inside an intersection, which neither extend nor end a
+    run, are not looked up, and the others first every few states only: a row that keeps its lane even if all
+    the states between those are off the centerline does keep it (more states off it only make longer runs).
+    The other rows are then looked up in full.
+    """
     n, n_t = centres.shape[:2]
     out = np.full(n, np.nan)
-    near = np.zeros((n, n_t), dtype=bool)
-    stretches: list[Polyline] = []
-    group_rows: list[np.ndarray] = []
-    scored = np.zeros(n, dtype=bool)
-    r = LANE_KEEPING_DEVIATION_M
+    n_rows = np.diff(row_start)
+    kept: list[int] = []  # the scenes with rows and a centerline
+    lines: list[Polyline] = []
     for k, line in enumerate(centerlines):
-        r0, r1 = int(row_start[k]), int(row_start[k + 1])
-        if line is None or r1 == r0:
-            continue
-        scored[r0:r1] = True
-        # (the segments near the scene's centres, as Polyline.near_mask picks them: none farther can hold one)
-        flat = centres[r0:r1].reshape(-1, 2)
-        seg_lo, seg_hi = line.segment_boxes
-        lo, hi = flat.min(axis=0), flat.max(axis=0)
-        segs = np.flatnonzero(np.all((seg_hi + r >= lo) & (seg_lo - r <= hi), axis=1))
-        if len(segs) == 0:
-            continue
-        first, last = int(segs[0]), int(segs[-1])
-        stretches.append(Polyline(line.points[first : last + 2], line.cumulative_m[first : last + 2]))
-        group_rows.append(np.arange(r0, r1))
-    if stretches:
-        grid = SegmentGrid(stretches, np.full(len(stretches), r), groups=np.arange(len(stretches)))
-        rows = np.concatenate(group_rows)
-        group = np.repeat(np.arange(len(stretches)), [len(g) * n_t for g in group_rows])
-        p_idx, _, _ = grid.near(centres[rows].reshape(-1, 2), group_of_point=group)
-        hit = np.zeros(len(rows) * n_t, dtype=bool)
-        hit[p_idx] = True
-        near[rows] = hit.reshape(len(rows), n_t)
-    out[scored] = _lane_keeping_of_exceed(~near[scored], inside[scored])
+        if line is not None and n_rows[k] > 0:
+            kept.append(k)
+            lines.append(line)
+    if not kept:
+        return out
+    line_of_scene = np.full(len(n_rows), -1)
+    line_of_scene[kept] = np.arange(len(kept))
+    line_of_row = np.repeat(line_of_scene, n_rows)  # (N,) -1: no centerline
+    r = LANE_KEEPING_DEVIATION_M
+    # the segments near each scene's centres: their boxes grown by the deviation meet the centres' box
+    flat = centres.reshape(-1, 2)
+    with_rows = n_rows > 0
+    slot = np.cumsum(with_rows) - 1  # (S,) a scene's place among those with rows
+    lo = np.minimum.reduceat(flat, row_start[:-1][with_rows] * n_t, axis=0)[slot[kept]]  # (K, 2)
+    hi = np.maximum.reduceat(flat, row_start[:-1][with_rows] * n_t, axis=0)[slot[kept]]
+    n_seg = np.array([len(line.points) - 1 for line in lines])
+    line_of_seg = np.repeat(np.arange(len(lines)), n_seg)
+    seg_lo = np.concatenate([line.segment_boxes[0] for line in lines])
+    seg_hi = np.concatenate([line.segment_boxes[1] for line in lines])
+    near = np.all((seg_hi + r >= lo[line_of_seg]) & (seg_lo - r <= hi[line_of_seg]), axis=1)  # (S,)
+    close = np.zeros((n, n_t), dtype=bool)  # within the deviation of the centerline
+    has_near = np.bincount(line_of_seg[near], minlength=len(lines)) > 0
+    if has_near.any():
+        a = np.concatenate([line.points[:-1] for line in lines])
+        d = np.concatenate([line.points[1:] for line in lines]) - a
+        len2 = np.einsum("sk,sk->s", d, d)
+        segments = (line_of_seg, *np.ascontiguousarray(a.T), *np.ascontiguousarray(d.T), len2)
+        wanted = ((line_of_row >= 0) & has_near[line_of_row])[:, None] & ~inside  # (N, T): to look up
+        probe = np.zeros(n_t, dtype=bool)
+        probe[:: max(1, _lane_keeping_need() // 2)] = True
+
+        def look_up(ask: np.ndarray) -> None:
+            asked = np.flatnonzero(ask.reshape(-1))  # (row, state) flat
+            if len(asked):
+                _, _, dist2 = _nearest_segments(flat[asked], line_of_row[asked // n_t], near, segments)
+                close.reshape(-1)[asked] = dist2 <= r * r
+
+        look_up(wanted & probe)
+        unsure = _lane_keeping_of_exceed(~close, inside) == 0.0
+        look_up(wanted & ~probe & unsure[:, None])
+    scored = line_of_row >= 0
+    out[scored] = _lane_keeping_of_exceed(~close[scored], inside[scored])
     return out
+
+
+def _lane_keeping_need() -> int:
+    """How many consecutive counted states off the centerline fail lane keeping."""
+    return int(np.ceil(LANE_KEEPING_WINDOW_S / SIM_DT_S - 1e-9))
 
 
 def _lane_keeping_of_exceed(exceed: np.ndarray, inside: np.ndarray) -> np.ndarray:
     """LK per row from the (N, T) "farther than 0.5 m from the centerline" and "in an intersection"."""
-    need = int(np.ceil(LANE_KEEPING_WINDOW_S / SIM_DT_S - 1e-9))
+    need = _lane_keeping_need()
     count = exceed & ~inside  # extends the run
     reset = ~exceed & ~inside  # ends it
     total = np.cumsum(count, axis=1)  # (N, T) states counted so far

@@ -197,24 +197,18 @@ def _distinct_rows(states: SimulatedStates, scene_of_row: np.ndarray) -> tuple[n
     """(the first row of each distinct (scene, states) in row order, the index among those of every row's
     twin). Rows are compared bit for bit on what the subscores other than comfort read: x, y, heading and
     speed."""
-    n = len(scene_of_row)
     columns = (states.x_m, states.y_m, states.heading_rad, states.speed_mps)
-    # only rows of one scene with the same final speed and final y (bit for bit) can be twins: sort by those,
-    # and compare whole rows within the runs where they agree only
-    probe = (states.speed_mps[:, -1].view(np.int64), states.y_m[:, -1].view(np.int64), scene_of_row)
-    order = np.lexsort(probe)
-    same = np.ones(max(n - 1, 0), dtype=bool)
-    for column in probe:
-        same &= column[order[1:]] == column[order[:-1]]
-    first_of = np.arange(n)  # each row's first twin
-    if same.any():
-        for run in np.split(order, np.flatnonzero(~same) + 1):
-            if len(run) > 1:
-                seen: dict[bytes, int] = {}
-                for i in np.sort(run).tolist():
-                    first_of[i] = seen.setdefault(b"".join(c[i].tobytes() for c in columns), i)
-    keep = np.flatnonzero(first_of == np.arange(n))
-    return keep, np.searchsorted(keep, first_of)
+    bits = np.concatenate(
+        [scene_of_row.astype(np.int64)[:, None], *(np.ascontiguousarray(c).view(np.int64) for c in columns)],
+        axis=1,
+    )  # (N, 1 + 4 T): a row's scene and the bits of its states, compared as one opaque value below
+    rows = bits.view(np.dtype((np.void, bits.shape[1] * bits.itemsize))).reshape(-1)
+    _, twin = np.unique(rows, return_inverse=True)  # (N,) each row's class of identical rows
+    twin = twin.reshape(-1)
+    first = np.full(int(twin.max(initial=-1)) + 1, len(rows))
+    np.minimum.at(first, twin, np.arange(len(rows)))  # each class's first row
+    keep = np.sort(first)
+    return keep, np.searchsorted(keep, first[twin])
 
 
 def score_scenes(
@@ -228,9 +222,9 @@ def score_scenes(
     simulate to the same states are scored once.
 
     A scene's ``rows`` scores only those of its candidates (its result holds R candidates, in that order).
-    All of them are still simulated -- where a row's states round in the last bit depends on how many rows
-    share its BLAS call (``simulate.blockwise_matmul``) -- so the others only need the right shape (any
-    placeholder will do). Each scored candidate then gets exactly what it gets when all are scored, except
+    All of them still take their places in the simulation's matrix products -- where a row's states round in
+    the last bit depends on how many rows share its BLAS call (``simulate.blockwise_matmul``) -- so the others
+    only need the right shape (any placeholder will do). Each scored candidate then gets exactly what it gets when all are scored, except
     for two things that look at the scored candidates together: the default EP normaliser (pass
     ``ep_normaliser_m``), and whether the scene has lanes nearby at all: DDC is absent (NaN) for every
     candidate when no lane lies near the scored ones, even if one lies near the others.
@@ -262,18 +256,19 @@ def score_scenes(
     map_used = map if has_map else None
     n_total = int(row_start[-1])
 
-    states = simulate_scenes(np.concatenate(cands), [sc.ego for sc in scenes], row_start)
-    comfort_all = metrics.comfort(states, layout)  # every row: its filters are row-count dependent products
-    if any(sc.rows is not None for sc in scenes):  # from here on, the scored rows only
+    pools = row_start  # every candidate takes its place in the simulation's row-count dependent products ...
+    scored = None  # ... but only the scored ones (when not all) are simulated
+    if any(sc.rows is not None for sc in scenes):
         picked = [
             np.arange(len(c)) if sc.rows is None else np.asarray(sc.rows, dtype=np.int64)
             for sc, c in zip(scenes, cands)
         ]
         scored = np.concatenate([start + p for start, p in zip(row_start[:-1].tolist(), picked)])
-        states, comfort_all = states.rows(scored), comfort_all[scored]
         row_start = np.concatenate([[0], np.cumsum([len(p) for p in picked])]).astype(np.int64)
         layout = metrics.SceneLayout(row_start, agent_start)
         n_total = int(row_start[-1])
+    states = simulate_scenes(np.concatenate(cands), [sc.ego for sc in scenes], pools, scored)
+    comfort_all = metrics.comfort(states, metrics.SceneLayout(pools, agent_start), scored)  # (such products)
     # the other subscores are functions of a row's states (and its scene): candidates that simulate to the
     # same states (a time gap with no lead, ...) are scored once, then every row reads its first twin's scores
     keep, twin_of = _distinct_rows(states, layout.scene_of_row)
@@ -297,56 +292,49 @@ def score_scenes(
             dac_all = metrics.drivable_area_compliance(areas)
         if areas.has_lanes:
             ddc_all = metrics.driving_direction_compliance(states, areas)
-    progress_all = np.zeros(len(states))
-    path_names = []
-    lane_paths: list[Polyline | None] = []  # the centerline each scene's lane keeping is measured against
-    for k, sc in enumerate(scenes):
-        rows = slice(int(starts[k]), int(starts[k + 1]))
-        path, lane_path, path_name = _reference_path(map_used, world_poses[k], sc.reference_poses)
-        path_names.append(path_name)
-        lane_paths.append(lane_path)
-        progress_all[rows] = metrics.progress_of_centres(centres[rows], path)
-        if areas is not None and not areas.scene_has_lanes[k]:
-            ddc_all[rows] = np.nan
+    references = [_reference_path(map_used, p, sc.reference_poses) for p, sc in zip(world_poses, scenes)]
+    progress_all = metrics.progress_of_scenes(centres, [path for path, _, _ in references], starts)
     if areas is not None:
+        ddc_all[~areas.scene_has_lanes[layout.scene_of_row]] = np.nan
+        lane_paths = [lane_path for _, lane_path, _ in references]  # what each scene's lane keeping measures
         lk_all = metrics.lane_keeping_of_scenes(centres, lane_paths, areas.center_in_intersection, starts)
     nc_all, ttc_all, dac_all, ddc_all, lk_all, progress_all = (
         a[twin_of] for a in (nc_all, ttc_all, dac_all, ddc_all, lk_all, progress_all)
     )
 
+    multiplier = nc_all * np.where(np.isnan(dac_all), 1.0, dac_all)
+    # EP's normaliser per scene: given, else the largest progress weighted by the multiplier (0 without rows)
+    given = [sc.ep_normaliser_m for sc in scenes]
+    normalisers = np.array([0.0 if g is None else float(g) for g in given])
+    sizes = np.diff(row_start)
+    default = np.array([g is None for g in given]) & (sizes > 0)
+    if default.any():
+        best = np.maximum.reduceat(progress_all * multiplier, row_start[:-1][sizes > 0])  # (scenes with rows)
+        normalisers[default] = best[default[sizes > 0]]
+    normaliser_of_row = np.repeat(normalisers, sizes)
+    ep_all = np.ones(n_total)
+    measured = normaliser_of_row > PROGRESS_DISTANCE_THRESHOLD_M  # else EP is 1
+    ep_all[measured] = np.clip(progress_all[measured] / normaliser_of_row[measured], 0.0, 1.0)
+    weights = PROGRESS_WEIGHT + TTC_WEIGHT + COMFORT_WEIGHT
+    weighted = PROGRESS_WEIGHT * ep_all + TTC_WEIGHT * ttc_all + COMFORT_WEIGHT * comfort_all
+    pdms_all = multiplier * weighted / weights
     out = []
     for k, sc in enumerate(scenes):
         rows = slice(int(row_start[k]), int(row_start[k + 1]))
-        n = rows.stop - rows.start
-        nc, ttc, comfort = nc_all[rows], ttc_all[rows], comfort_all[rows]
-        dac, ddc, lk, progress = dac_all[rows], ddc_all[rows], lk_all[rows], progress_all[rows]
-        path_name = path_names[k]
-
-        multiplier = nc * np.where(np.isnan(dac), 1.0, dac)
-        if sc.ep_normaliser_m is None:
-            normaliser = float(np.max(progress * multiplier)) if n else 0.0
-        else:
-            normaliser = float(sc.ep_normaliser_m)
-        if normaliser > PROGRESS_DISTANCE_THRESHOLD_M:
-            ep = np.clip(progress / normaliser, 0.0, 1.0)
-        else:
-            ep = np.ones(n)
-        weights = PROGRESS_WEIGHT + TTC_WEIGHT + COMFORT_WEIGHT
-        pdms = multiplier * (PROGRESS_WEIGHT * ep + TTC_WEIGHT * ttc + COMFORT_WEIGHT * comfort) / weights
         out.append(
             ScoreResult(
-                nc=nc,
-                dac=dac,
-                ddc=ddc,
-                lk=lk,
-                ep=ep,
-                ttc=ttc,
-                comfort=comfort,
-                pdms=pdms,
-                progress_m=progress,
-                ep_normaliser_m=normaliser,
+                nc=nc_all[rows],
+                dac=dac_all[rows],
+                ddc=ddc_all[rows],
+                lk=lk_all[rows],
+                ep=ep_all[rows],
+                ttc=ttc_all[rows],
+                comfort=comfort_all[rows],
+                pdms=pdms_all[rows],
+                progress_m=progress_all[rows],
+                ep_normaliser_m=float(normalisers[k]),
                 has_map=has_map,
-                progress_reference=path_name,
+                progress_reference=references[k][2],
                 mode=sc.forecast.mode,
             )
         )

@@ -26,6 +26,7 @@ instead, and why:
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, fields
 from enum import IntEnum
 from functools import cached_property, lru_cache
@@ -199,9 +200,10 @@ def footprint_corners(x_m: np.ndarray, y_m: np.ndarray, heading_rad: np.ndarray)
     return np.stack([cx, cy], axis=-1)
 
 
-def _initial_dynamics(ego: EgoState) -> tuple[np.ndarray, np.ndarray]:
-    v0 = np.nan_to_num(np.asarray(ego.velocity_mps, dtype=np.float64))
-    a0 = np.nan_to_num(np.asarray(ego.acceleration_mps2, dtype=np.float64))
+def _initial_dynamics(egos: Sequence[EgoState]) -> tuple[np.ndarray, np.ndarray]:
+    """(E, 2) the egos' current velocities and accelerations (ego frame), NaN read as 0."""
+    v0 = np.nan_to_num(np.array([ego.velocity_mps for ego in egos], dtype=np.float64).reshape(-1, 2))
+    a0 = np.nan_to_num(np.array([ego.acceleration_mps2 for ego in egos], dtype=np.float64).reshape(-1, 2))
     return v0, a0
 
 
@@ -213,18 +215,32 @@ def _initial_yaw_rate(v0: np.ndarray, a0: np.ndarray) -> float:
     return 0.0
 
 
-def blockwise_matmul(x: np.ndarray, m: np.ndarray, row_start: np.ndarray | None) -> np.ndarray:
-    """``x @ m``, one product per block of rows ``row_start[k]:row_start[k + 1]`` (None: one block).
+def blockwise_matmul(
+    x: np.ndarray, m: np.ndarray, row_start: np.ndarray | None, rows: np.ndarray | None = None
+) -> np.ndarray:
+    """``x @ m`` for (..., N, K) ``x`` -- one or more stacked inputs --, one product per block of rows
+    ``row_start[k]:row_start[k + 1]`` (None: one block).
 
     BLAS rounds a row's product differently depending on how many rows share the call, so rows of several
-    scenes stacked together are multiplied scene by scene: each gets the bits it gets when scored alone.
+    scenes stacked together are multiplied scene by scene: each gets the bits it gets when scored alone. Blocks
+    of the same size (and the stacked inputs) go into one stacked matmul, which is one such product per block.
+    ``rows`` (R,), with ``row_start``: ``x`` holds only these rows of the blocked matrix, and their products
+    are returned. The others are zeros in the products: a row's bits depend on where it sits in its block, not
+    on the other rows' values.
     """
+    if rows is not None:
+        if row_start is None:
+            raise ValueError("rows need the row_start of the blocks they sit in")
+        full = np.zeros((*x.shape[:-2], int(row_start[-1]), x.shape[-1]))
+        full[..., rows, :] = x
+        return blockwise_matmul(full, m, row_start)[..., rows, :]
     if row_start is None or len(row_start) <= 2:
         return x @ m
-    out = np.empty((x.shape[0], m.shape[1]))
-    for lo, hi in zip(row_start[:-1].tolist(), row_start[1:].tolist()):
-        if hi > lo:
-            out[lo:hi] = x[lo:hi] @ m
+    out = np.empty((*x.shape[:-1], m.shape[1]))
+    sizes = np.diff(row_start)
+    for size in np.unique(sizes[sizes > 0]).tolist():
+        block_rows = row_start[:-1][sizes == size][:, None] + np.arange(size)  # (B, size): blocks this size
+        out[..., block_rows, :] = x[..., block_rows, :] @ m
     return out
 
 
@@ -236,33 +252,43 @@ def simulate(candidates: np.ndarray, ego: EgoState) -> SimulatedStates:
     return simulate_scenes(cand, [ego], np.array([0, cand.shape[0]]))
 
 
-def simulate_scenes(candidates: np.ndarray, egos: list[EgoState], row_start: np.ndarray) -> SimulatedStates:
+def simulate_scenes(
+    candidates: np.ndarray, egos: Sequence[EgoState], row_start: np.ndarray, rows: np.ndarray | None = None
+) -> SimulatedStates:
     """:func:`simulate` for the candidates of several scenes stacked: rows ``row_start[k]:row_start[k + 1]``
-    start from ``egos[k]``. Every row is bit for bit what :func:`simulate` gives for its scene alone."""
+    start from ``egos[k]``. Every row is bit for bit what :func:`simulate` gives for its scene alone.
+
+    ``rows`` (R,): the states of these candidates only (in that order). The others still hold their places in
+    the products (:func:`blockwise_matmul`), so any placeholder will do for them."""
     cand = np.asarray(candidates, dtype=np.float64)
     n = cand.shape[0]
     op = min_jerk_operator()  # (4, 41, 11)
     n_in = op.shape[2]
     op_flat = op.reshape(-1, n_in).T  # (11, 4 * 41)
     sizes = np.diff(row_start)
-    dynamics = [_initial_dynamics(ego) for ego in egos]
-    v0 = np.repeat(np.array([v for v, _ in dynamics]).reshape(-1, 2), sizes, axis=0)  # (N, 2) per row
-    a0 = np.repeat(np.array([a for _, a in dynamics]).reshape(-1, 2), sizes, axis=0)
-    yaw_rate0 = np.repeat(np.array([_initial_yaw_rate(v, a) for v, a in dynamics]), sizes)[:, None]
+    v_ego, a_ego = _initial_dynamics(egos)
+    v0 = np.repeat(v_ego, sizes, axis=0)  # (N, 2) per row
+    a0 = np.repeat(a_ego, sizes, axis=0)
+    yaw_rate0 = np.repeat(np.array([_initial_yaw_rate(v, a) for v, a in zip(v_ego, a_ego)]), sizes)[:, None]
     zeros = np.zeros((n, 1))
-
-    def axis(values: np.ndarray, vel0: np.ndarray, acc0: np.ndarray) -> np.ndarray:
-        inputs = np.concatenate([zeros, values, vel0, acc0], axis=1)  # (N, 11)
-        out = blockwise_matmul(inputs, op_flat, row_start)  # (N, 4 * 41)
-        return out.reshape(n, 4, op.shape[1]).transpose(1, 0, 2)  # (4, N, 41): value, velocity, accel., jerk
-
-    px = axis(cand[:, :, 0], v0[:, 0:1], a0[:, 0:1])
-    py = axis(cand[:, :, 1], v0[:, 1:2], a0[:, 1:2])
+    # the interpolants of x, y and the pose headings (unwrapped, the current heading is 0), in one product
+    pose_heading = np.unwrap(np.concatenate([zeros, cand[:, :, 2]], axis=1), axis=1)
+    inputs = np.stack(
+        [
+            np.concatenate([zeros, cand[:, :, 0], v0[:, 0:1], a0[:, 0:1]], axis=1),
+            np.concatenate([zeros, cand[:, :, 1], v0[:, 1:2], a0[:, 1:2]], axis=1),
+            np.concatenate([zeros, pose_heading[:, 1:], yaw_rate0, zeros], axis=1),
+        ]
+    )  # (3, N, 11)
+    out = blockwise_matmul(inputs, op_flat, row_start)  # (3, N, 4 * 41)
+    if rows is not None:
+        out = out[:, rows]  # (3, R, 4 * 41)
+    # (3, 4, R, 41): per interpolant its value, velocity, acceleration and jerk
+    px, py, ph = out.reshape(3, out.shape[1], 4, op.shape[1]).transpose(0, 2, 1, 3)
     speed = np.hypot(px[1], py[1])
 
-    # heading: interpolate the pose headings (unwrapped, the current heading is 0) ...
-    pose_heading = np.unwrap(np.concatenate([zeros, cand[:, :, 2]], axis=1), axis=1)
-    h_interp = axis(pose_heading[:, 1:], yaw_rate0, zeros)[0]
+    # heading: the interpolated pose headings ...
+    h_interp = ph[0]
     # ... and replace it by the direction of travel once the car moves
     travel = np.arctan2(py[1], px[1])
     reversing = (np.cos(h_interp) * px[1] + np.sin(h_interp) * py[1]) < 0.0
@@ -281,10 +307,10 @@ def simulate_scenes(candidates: np.ndarray, egos: list[EgoState], row_start: np.
 
     nt = heading.shape[1]
     yaw_rate = blockwise_matmul(
-        heading, savgol_matrix(nt, *YAW_RATE_SAVGOL, deriv=1, delta=SIM_DT_S).T, row_start
+        heading, savgol_matrix(nt, *YAW_RATE_SAVGOL, deriv=1, delta=SIM_DT_S).T, row_start, rows
     )
     yaw_accel = blockwise_matmul(
-        heading, savgol_matrix(nt, *YAW_ACCEL_SAVGOL, deriv=2, delta=SIM_DT_S).T, row_start
+        heading, savgol_matrix(nt, *YAW_ACCEL_SAVGOL, deriv=2, delta=SIM_DT_S).T, row_start, rows
     )
     return SimulatedStates(
         x_m=px[0],

@@ -40,7 +40,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
-from functools import cached_property, lru_cache
+from functools import lru_cache
 
 import numpy as np
 
@@ -58,13 +58,15 @@ from d3moe_logs.scoring import (
 )
 from d3moe_logs.scoring.constants import EGO_FRONT_LENGTH_M, EGO_HALF_WIDTH_M, SIM_DT_S
 from d3moe_logs.scoring.forecast import OracleFrames, causal_forecasts
+from d3moe_logs.scoring.metrics import _nearest_segments, progress_of_scenes
 from d3moe_logs.scoring.paths import (
+    _DENSE_PROJECT_ELEMENTS,
+    _PROJECT_MARGIN_M,
     Polyline,
-    lane_reference_path_in_ego_frame,
     lane_reference_paths_in_ego_frame,
     segment_lengths,
 )
-from d3moe_logs.scoring.pdm import ScoringScene, raw_progress_of_states, score_scenes
+from d3moe_logs.scoring.pdm import ScoringScene, _reference_path, score_scenes
 from d3moe_logs.scoring.simulate import SimulatedStates, simulate_scenes, smoothstep
 
 log = logging.getLogger(__name__)
@@ -122,19 +124,41 @@ class _Path:
         xy = np.stack([np.interp(sq, self.s, self.xy[:, 0]), np.interp(sq, self.s, self.xy[:, 1])], axis=-1)
         return xy, np.interp(sq, self.s, self.heading)
 
-    def polyline(self) -> Polyline | None:
-        return Polyline.from_points(self.xy)
-
     def lateral_speed_limit(self) -> np.ndarray:
         """The lateral acceleration bound's speed limit at arc lengths k * ``_CURVE_GRID_M`` (inf on a path too
         short to have a curvature); :func:`_curve_speed_limits` anticipates it."""
-        grid = np.arange(0.0, self.s[-1] + _CURVE_GRID_M, _CURVE_GRID_M)  # exactly k * 0.5 m
-        heading = np.interp(grid, self.s, self.heading)
-        if len(grid) < 3:
-            return np.full(len(grid), np.inf)
-        kappa = np.abs(np.gradient(heading, grid))
-        kappa = np.convolve(kappa, np.ones(5) / 5.0, mode="same")  # 2.5 m moving average
-        return np.sqrt(LAT_ACCEL_LIMIT_MPS2 / np.maximum(kappa, 1e-6))
+        return _lateral_speed_limits([self])[0]
+
+
+_MOVING_AVERAGE = np.ones(5) / 5.0  # the curvature's, over 2.5 m of the grid
+
+
+def _lateral_speed_limits(paths: Sequence[_Path]) -> list[np.ndarray]:
+    """:meth:`_Path.lateral_speed_limit` of each path: sqrt(lateral acceleration bound / curvature), the
+    curvature the heading's rate of change on the grid (``np.gradient``'s, with its arithmetic), averaged over
+    2.5 m (``np.convolve``, path by path). The paths' grids one after the other."""
+    grids = [np.arange(0.0, path.s[-1] + _CURVE_GRID_M, _CURVE_GRID_M) for path in paths]  # exactly k * 0.5 m
+    out = [np.full(len(grid), np.inf) for grid in grids]
+    curved = [k for k, grid in enumerate(grids) if len(grid) >= 3]
+    if not curved:
+        return out
+    n = np.array([len(grids[k]) for k in curved])
+    heading = np.concatenate([np.interp(grids[k], paths[k].s, paths[k].heading) for k in curved])
+    # np.gradient on the uniform grid: central differences inside, one-sided at the ends
+    first = _first_of_runs(n)
+    last = first + n - 1
+    rate = np.empty_like(heading)
+    rate[1:-1] = (heading[2:] - heading[:-2]) / (2.0 * _CURVE_GRID_M)
+    rate[first] = (heading[first + 1] - heading[first]) / _CURVE_GRID_M
+    rate[last] = (heading[last] - heading[last - 1]) / _CURVE_GRID_M
+    kappa = np.abs(rate)
+    # (a grid shorter than the average gives np.convolve's 5 values)
+    smooth = [np.convolve(kappa[a:b], _MOVING_AVERAGE, mode="same") for a, b in zip(first, last + 1)]
+    limit = np.sqrt(LAT_ACCEL_LIMIT_MPS2 / np.maximum(np.concatenate(smooth), 1e-6))
+    ends = np.cumsum([len(v) for v in smooth]).tolist()
+    for k, a, b in zip(curved, [0, *ends[:-1]], ends):
+        out[k] = limit[a:b]
+    return out
 
 
 def _curve_speed_limits(paths: Sequence[_Path]) -> list[np.ndarray]:
@@ -142,7 +166,7 @@ def _curve_speed_limits(paths: Sequence[_Path]) -> list[np.ndarray]:
     bound, anticipated by braking at ``CURVE_BRAKE_MPS2`` for the tighter bends ahead,
     ``limit[i] = min(lateral[i], sqrt(limit[i + 1]^2 + 2 b dx))`` from the path's end backwards. The paths are
     swept together, aligned at their ends (the rows' padding in front is never read)."""
-    lateral = [path.lateral_speed_limit() for path in paths]
+    lateral = _lateral_speed_limits(paths)
     if not lateral:
         return []
     width = max(len(v) for v in lateral)
@@ -156,70 +180,216 @@ def _curve_speed_limits(paths: Sequence[_Path]) -> list[np.ndarray]:
     return [row[width - len(v) :].copy() for row, v in zip(table, lateral)]
 
 
-def _dedupe(s: np.ndarray, xy: np.ndarray, heading: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    keep = np.ones(len(s), dtype=bool)
-    keep[1:] = np.diff(s) > 1e-3
-    return s[keep], xy[keep], heading[keep]
+def _first_of_runs(counts: np.ndarray) -> np.ndarray:
+    """(K,) where each run of ``counts`` (K,) consecutive elements starts in their concatenation."""
+    return np.cumsum(counts) - counts
 
 
-def _unwrap(angles: np.ndarray) -> np.ndarray:
-    """``np.unwrap`` of a 1-D float64 array, bit for bit; quick when no step reaches pi (no correction)."""
-    step = angles[1:] - angles[:-1]
-    if not (np.abs(step) < np.pi).all():
-        return np.unwrap(angles)
-    out = angles.copy()
-    out[1:] = angles[1:] + 0.0  # (np.unwrap adds its all-zero correction)
+def _padded_runs(values: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The runs of ``counts`` (K,) consecutive ``values`` (flat) as the rows of a (K, max count) table, each
+    padded with its last value; and the (K, max count) mask of the values (``table[mask]`` gives them back)."""
+    width = int(counts.max()) if len(counts) else 0
+    mask = np.arange(width) < counts[:, None]
+    last = values[np.maximum(np.cumsum(counts) - 1, 0)] if len(values) else np.zeros(len(counts))
+    table = np.repeat(last[:, None], width, axis=1)
+    table[mask] = values
+    return table, mask
+
+
+def _cumsum_runs(values: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """Each run's own ``np.cumsum`` of ``counts`` (K,) consecutive ``values`` (flat), bit for bit: summed along
+    a padded row each (a cumsum over the concatenation would carry the runs before into each run's sums)."""
+    table, mask = _padded_runs(values, counts)
+    out: np.ndarray = np.cumsum(table, axis=1)[mask]
     return out
 
 
-def _heading_of_points(xy: np.ndarray, fallback: float) -> np.ndarray:
-    if len(xy) < 2:
-        return np.full(len(xy), fallback)
-    d = np.empty_like(xy)  # np.gradient(xy, axis=0), with its arithmetic
-    d[1:-1] = (xy[2:] - xy[:-2]) / 2.0
-    d[0] = xy[1] - xy[0]
-    d[-1] = xy[-1] - xy[-2]
-    return _unwrap(np.arctan2(d[:, 1], d[:, 0]))
+def _unwrap(angles: np.ndarray) -> np.ndarray:
+    """``np.unwrap(angles, axis=-1)`` of a float64 array, bit for bit; quick when no step reaches pi (no
+    correction)."""
+    if not (np.abs(angles[..., 1:] - angles[..., :-1]) < np.pi).all():
+        return np.unwrap(angles, axis=-1)
+    out = angles.copy()
+    out[..., 1:] = angles[..., 1:] + 0.0  # (np.unwrap adds its all-zero correction)
+    return out
 
 
-def _build_path(
-    base_xy: np.ndarray, base_heading: np.ndarray, lane: Polyline | None, extension_m: float
-) -> _Path:
-    """The base points (ego frame) followed by an extension along ``lane`` or with the final curvature."""
-    seg = segment_lengths(base_xy)
-    s = np.concatenate([[0.0], np.cumsum(seg)])
-    s, xy, heading = _dedupe(s, base_xy, _unwrap(base_heading))
-    s_end, end_xy, end_h = float(s[-1]), xy[-1], float(heading[-1])
-    u = np.arange(1.0, extension_m + 1.0, 1.0)
-    ext_xy: np.ndarray | None = None
-    along_lane = False
-    if lane is not None:
-        s_c, lat_c, h_c = lane.project(end_xy[None])
-        if abs(lat_c[0]) < 2.5 and abs(float(wrap_angle(end_h - h_c[0]))) < np.radians(45.0):
-            pts, hs = lane.interpolate(s_c[0] + u)
-            offset = lat_c[0] * (1.0 - smoothstep(u / 20.0))
-            ext_xy = pts + offset[:, None] * np.stack([-np.sin(hs), np.cos(hs)], axis=-1)
-            along_lane = True
-    if ext_xy is None:
-        kappa = 0.0
-        back = np.searchsorted(s, s_end - 5.0)
-        if s_end - s[back] > 1.0:
-            kappa = float(np.clip((heading[-1] - heading[back]) / (s_end - s[back]), -0.2, 0.2))
-        h = end_h + kappa * u
-        if abs(kappa) > 1e-6:
-            ext_xy = end_xy + np.stack(
-                [(np.sin(h) - np.sin(end_h)) / kappa, (np.cos(end_h) - np.cos(h)) / kappa], axis=-1
-            )
-        else:
-            ext_xy = end_xy + u[:, None] * np.array([np.cos(end_h), np.sin(end_h)])
-    ext_line = np.concatenate([end_xy[None], ext_xy])
-    ext_h = _heading_of_points(ext_line, end_h)
-    ext_h += 2.0 * np.pi * np.round((end_h - ext_h[0]) / (2.0 * np.pi))  # continue the unwrapped heading
-    ext_s = s_end + np.concatenate([[0.0], np.cumsum(segment_lengths(ext_line))])
-    all_s, all_xy, all_h = _dedupe(
-        np.concatenate([s, ext_s[1:]]), np.concatenate([xy, ext_xy]), np.concatenate([heading, ext_h[1:]])
-    )
-    return _Path(all_s, all_xy, all_h, s_end, along_lane)
+def _headings_of_runs(xy: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """The heading at each point of runs of ``counts`` (K,) consecutive points (at least two each) of (P, 2)
+    ``xy``: the direction of ``np.gradient(run, axis=0)`` (with its arithmetic), unwrapped along the run."""
+    first = _first_of_runs(counts)
+    last = first + counts - 1
+    d = np.empty_like(xy)
+    d[1:-1] = (xy[2:] - xy[:-2]) / 2.0  # (central differences; the runs' ends are set next)
+    d[first] = xy[first + 1] - xy[first]
+    d[last] = xy[last] - xy[last - 1]
+    table, mask = _padded_runs(np.arctan2(d[:, 1], d[:, 0]), counts)
+    out: np.ndarray = _unwrap(table)[mask]  # (the padding after a run does not reach it)
+    return out
+
+
+def _project_on_lines(
+    points: np.ndarray, lines: Sequence[Polyline], point_start: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:meth:`Polyline.project` of the (P, 2) ``points`` -- points ``point_start[k]:point_start[k + 1]`` on
+    ``lines[k]`` --, bit for bit, all lines in one pass: (arc length, signed lateral offset, heading of the
+    segment projected onto), (P,) each.
+
+    Each line's points are searched as ``project`` searches them (``metrics.arc_lengths_on_paths`` reads its
+    thresholds alike): every segment when there are few points x segments, else the segments near the
+    points' bounding box first and, for a point farther than that margin from the nearest of those, every
+    segment; the nearest segment is the first one at the least distance. The offset and the heading are that
+    segment's, from ``project``'s arithmetic."""
+    if len(points) == 0:
+        return np.zeros(0), np.zeros(0), np.zeros(0)
+    n_lines = len(lines)
+    n_pts = np.diff(point_start)
+    n_seg = np.array([len(line.points) - 1 for line in lines], dtype=np.int64)
+    a = np.concatenate([line.points[:-1] for line in lines])  # (S, 2) every line's segments, in order
+    b = np.concatenate([line.points[1:] for line in lines])
+    d = b - a
+    len2 = np.einsum("sk,sk->s", d, d)
+    start_m = np.concatenate([line.cumulative_m[:-1] for line in lines])  # arc length at each segment's start
+    line_of_seg = np.repeat(np.arange(n_lines), n_seg)
+    line_of_point = np.repeat(np.arange(n_lines), n_pts)
+    every = n_pts * n_seg <= _DENSE_PROJECT_ELEMENTS  # (lines,) searched in every segment
+    searched = every[line_of_seg]
+    if not every.all():
+        # the segments near each line's points: their bounding boxes meet the points' grown by the margin
+        lo = np.full((n_lines, 2), np.nan)
+        hi = np.full((n_lines, 2), np.nan)
+        with_points = n_pts > 0
+        firsts = point_start[:-1][with_points]
+        lo[with_points] = np.minimum.reduceat(points, firsts, axis=0) - _PROJECT_MARGIN_M
+        hi[with_points] = np.maximum.reduceat(points, firsts, axis=0) + _PROJECT_MARGIN_M
+        near = np.all((np.maximum(a, b) >= lo[line_of_seg]) & (np.minimum(a, b) <= hi[line_of_seg]), axis=1)
+        n_near = np.bincount(line_of_seg[near], minlength=n_lines)
+        every |= (n_near == 0) | (n_near == n_seg)  # (none near, or all: every segment)
+        searched = near | every[line_of_seg]
+    segments = (line_of_seg, *np.ascontiguousarray(a.T), *np.ascontiguousarray(d.T), len2)
+    seg, u, dist2 = _nearest_segments(points, line_of_point, searched, segments)
+    again = np.flatnonzero(~every[line_of_point] & (np.sqrt(dist2) > _PROJECT_MARGIN_M))
+    if len(again):
+        everywhere = np.ones(len(a), dtype=bool)
+        seg[again], u[again], dist2[again] = _nearest_segments(
+            points[again], line_of_point[again], everywhere, segments
+        )
+    ds = d[seg]
+    off_x = (points[:, 0] - a[seg, 0]) - u * ds[:, 0]
+    off_y = (points[:, 1] - a[seg, 1]) - u * ds[:, 1]
+    cross = ds[:, 0] * off_y - ds[:, 1] * off_x
+    s = start_m[seg] + u * np.sqrt(len2[seg])
+    return s, np.sign(cross) * np.sqrt(dist2), np.arctan2(ds[:, 1], ds[:, 0])
+
+
+def _build_paths(
+    base_xy: np.ndarray, base_heading: np.ndarray, lanes: Sequence[Polyline | None]
+) -> list[_Path]:
+    """The paths of K bases, (K, N, 2) points in the ego frame with their (K, N) headings: each base (without
+    points closer than 1 mm to the one before) followed by an extension of 0.4 x its length + 20 m, along its
+    lane (``lanes``, K) when it has one that its end lies near and along (within 2.5 m and 45 degrees),
+    merging onto the lane's centerline over 20 m, else with the base's final curvature (over its last 5 m,
+    clipped to 0.2 1/m). All bases at once, the ragged parts (what is kept of each base, each extension)
+    concatenated run after run."""
+    k_n, n = base_heading.shape
+    if k_n == 0:
+        return []
+    rows = np.arange(k_n)
+    # the bases: arc lengths (row by row, as np.cumsum of one; the steps from one row to the next dropped),
+    # unwrapped headings, the points kept
+    seg = np.append(segment_lengths(base_xy.reshape(-1, 2)), 0.0).reshape(k_n, n)[:, :-1]  # (K, N - 1)
+    s = np.zeros((k_n, n))
+    np.cumsum(seg, axis=1, out=s[:, 1:])
+    heading = _unwrap(base_heading)
+    keep = np.ones((k_n, n), dtype=bool)
+    keep[:, 1:] = s[:, 1:] - s[:, :-1] > 1e-3
+    n_base = keep.sum(axis=1)
+    s_base, xy_base, h_base = s[keep], base_xy[keep], heading[keep]  # (B,) ... each base's kept points
+    base_end = np.cumsum(n_base) - 1
+    s_end, end_xy, end_h = s_base[base_end], xy_base[base_end], h_base[base_end]
+
+    # the extensions' points at u = 1, 2, ... m from the end: len(np.arange(1.0, extension + 1.0, 1.0)) each
+    n_ext = np.ceil(0.4 * seg.sum(axis=1) + 20.0 + 1.0 - 1.0).astype(np.int64)
+    ext_row = np.repeat(rows, n_ext)
+    u = (np.arange(int(n_ext.sum())) - np.repeat(_first_of_runs(n_ext), n_ext) + 1).astype(np.float64)
+    ext_xy = np.empty((len(u), 2))
+    along_lane = np.zeros(k_n, dtype=bool)
+    with_lane = [k for k, lane in enumerate(lanes) if lane is not None]
+    if with_lane:
+        lines = [lane for lane in lanes if lane is not None]
+        s_c, lat_c, h_c = _project_on_lines(end_xy[with_lane], lines, np.arange(len(with_lane) + 1))
+        meets = (np.abs(lat_c) < 2.5) & (np.abs(wrap_angle(end_h[with_lane] - h_c)) < np.radians(45.0))
+        along_lane[with_lane] = meets
+        # along the lane: its points at the end's arc length + u (as Polyline.interpolate finds them), moved
+        # aside by the end's lateral offset, fading out over 20 m
+        s0, lat0, length = np.zeros(k_n), np.zeros(k_n), np.zeros(k_n)
+        s0[with_lane], lat0[with_lane] = s_c, lat_c
+        length[with_lane] = [line.length_m for line in lines]
+        at = along_lane[ext_row]  # (the extension points along a lane, row after row)
+        r = ext_row[at]
+        sq = np.minimum(np.maximum(s0[r] + u[at], 0.0), length[r])
+        pts, after = np.empty((len(sq), 2)), np.empty(len(sq), dtype=np.int64)
+        ends = np.cumsum(n_ext[along_lane]).tolist()
+        for i, lo, hi in zip(np.flatnonzero(meets).tolist(), [0, *ends[:-1]], ends):
+            lane, q = lines[i], sq[lo:hi]
+            pts[lo:hi, 0] = np.interp(q, lane.cumulative_m, lane.points[:, 0])
+            pts[lo:hi, 1] = np.interp(q, lane.cumulative_m, lane.points[:, 1])
+            after[lo:hi] = np.searchsorted(lane.cumulative_m, q, side="right")
+        # the heading of the segment each point lies on (Polyline.segment_headings'), in the lanes' points
+        n_lane = np.zeros(k_n, dtype=np.int64)
+        n_lane[with_lane] = [len(lane.points) for lane in lines]
+        lane_pts = np.concatenate([lane.points for lane in lines])
+        start = np.minimum(np.maximum(after - 1, 0), n_lane[r] - 2) + (np.cumsum(n_lane) - n_lane)[r]
+        d = lane_pts[start + 1] - lane_pts[start]
+        hs = np.arctan2(d[:, 1], d[:, 0])
+        offset = lat0[r] * (1.0 - smoothstep(u[at] / 20.0))
+        ext_xy[at] = pts + offset[:, None] * np.stack([-np.sin(hs), np.cos(hs)], axis=-1)
+    if not along_lane.all():
+        # with the final curvature: the heading's change over the last 5 m of the base (no curvature over less
+        # than 1 m; the first kept point at or past 5 m before the end, as np.searchsorted finds it)
+        back = np.cumsum(n_base) - n_base + (keep & (s < (s_end - 5.0)[:, None])).sum(axis=1)
+        span = s_end - s_base[back]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            kappa = np.where(span > 1.0, np.clip((end_h - h_base[back]) / span, -0.2, 0.2), 0.0)
+        at = ~along_lane[ext_row]
+        r, uu = ext_row[at], u[at]
+        h0, kap, xy0 = end_h[r], kappa[r], end_xy[r]
+        h = h0 + kap * uu
+        with np.errstate(divide="ignore", invalid="ignore"):
+            arc = xy0 + np.stack([(np.sin(h) - np.sin(h0)) / kap, (np.cos(h0) - np.cos(h)) / kap], axis=-1)
+        straight = xy0 + uu[:, None] * np.stack([np.cos(h0), np.sin(h0)], axis=-1)
+        ext_xy[at] = np.where((np.abs(kap) > 1e-6)[:, None], arc, straight)
+
+    # each extension's line from the base's end: headings (continuing the base's unwrapped heading), arc lengths
+    n_line = n_ext + 1
+    is_end = np.zeros(int(n_line.sum()), dtype=bool)
+    is_end[_first_of_runs(n_line)] = True
+    line_xy = np.empty((len(is_end), 2))
+    line_xy[is_end] = end_xy
+    line_xy[~is_end] = ext_xy
+    line_h = _headings_of_runs(line_xy, n_line)
+    turns = np.round((end_h - line_h[is_end]) / (2.0 * np.pi))
+    ext_h = line_h[~is_end] + (2.0 * np.pi * turns)[ext_row]
+    line_seg = segment_lengths(line_xy)  # (the steps from one line's end to the next one's start are dropped)
+    inner = np.ones(len(line_seg), dtype=bool)
+    inner[_first_of_runs(n_line)[1:] - 1] = False
+    ext_s = s_end[ext_row] + _cumsum_runs(line_seg[inner], n_ext)
+
+    # base and extension, row by row, without points closer than 1 mm to the one before
+    order = np.argsort(np.concatenate([np.repeat(rows, n_base), ext_row]), kind="stable")
+    all_s = np.concatenate([s_base, ext_s])[order]
+    all_xy = np.concatenate([xy_base, ext_xy])[order]
+    all_h = np.concatenate([h_base, ext_h])[order]
+    n_all = n_base + n_ext
+    kept = np.ones(len(all_s), dtype=bool)
+    kept[1:] = all_s[1:] - all_s[:-1] > 1e-3
+    kept[_first_of_runs(n_all)] = True
+    all_s, all_xy, all_h = all_s[kept], all_xy[kept], all_h[kept]
+    ends = np.cumsum(np.bincount(np.repeat(rows, n_all)[kept], minlength=k_n)).tolist()
+    return [
+        _Path(all_s[a:b], all_xy[a:b], all_h[a:b], end, along)
+        for a, b, end, along in zip([0, *ends[:-1]], ends, s_end.tolist(), along_lane.tolist())
+    ]
 
 
 def _recentred(base_xy: np.ndarray, lane: Polyline, blend_m: float) -> np.ndarray:
@@ -233,53 +403,87 @@ def _recentred(base_xy: np.ndarray, lane: Polyline, blend_m: float) -> np.ndarra
     return base_xy - (lat * w)[:, None] * normal
 
 
-def _lead(path: _Path, forecast: AgentForecast) -> tuple[np.ndarray, np.ndarray]:
-    """The nearest agent ahead in the path's corridor, on the fine time grid: (arc length of its rear, its
-    speed along the path); inf and 0 where there is none."""
-    line = path.polyline()
+def _leads(paths: Sequence[_Path], forecasts: Sequence[AgentForecast]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The nearest agent ahead in each path's corridor (of ``forecasts[k]`` for ``paths[k]``), on the fine time
+    grid: (arc length of its rear, its speed along the path); inf and 0 where there is none.
+
+    An agent is in the corridor when it projects onto the path (past its start, before its end) within half
+    its width + the ego's half width + 0.3 m. Only states within the corridor's reach of the path (the widest
+    agent's) can be: they are tested against the path's bounding box, then against the bounding boxes of
+    stretches of it, all grown by that reach, and only those left are projected. All paths at once: their
+    agents' states one after the other, the stretches and the agents in padded tables."""
     n_fine = len(_T_FINE)
-    no_lead = np.full(n_fine, np.inf), np.zeros(n_fine)
-    if line is None or len(forecast) == 0:
-        return no_lead
-    boxes = forecast.boxes  # (A, 41, 5)
+    out = [(np.full(n_fine, np.inf), np.zeros(n_fine)) for _ in paths]
+    lines = Polyline.from_runs(
+        np.concatenate([np.zeros((0, 2)), *(path.xy for path in paths)]), np.array([len(p.xy) for p in paths])
+    )
+    act = [k for k, (line, fc) in enumerate(zip(lines, forecasts)) if line is not None and len(fc)]
+    if not act:
+        return out
+    act_lines = [line for k in act if (line := lines[k]) is not None]
+    n_lines = len(act)
+    n_agents = np.array([len(forecasts[k]) for k in act])
+    boxes = np.concatenate([forecasts[k].boxes for k in act])  # (A, 41, 5) each line's agents in turn
+    valid = np.concatenate([forecasts[k].valid for k in act])  # (A, 41)
+    n_t = boxes.shape[1]
+    agent_line = np.repeat(np.arange(n_lines), n_agents)  # (A,)
+    x, y = boxes[..., ForecastColumn.X], boxes[..., ForecastColumn.Y]
     half = boxes[..., ForecastColumn.WIDTH] / 2.0 + EGO_HALF_WIDTH_M + 0.3
-    # only states within the corridor's reach of the path can be in it: test them against its bounding box,
-    # then against the bounding boxes of stretches of it, all grown by that reach
-    reach = float(half.max()) if half.size else 0.0
-    xy = boxes[..., :2]
-    x, y = boxes[..., 0], boxes[..., 1]  # (A, 41) each
-    pts = line.points
-    (lo_x, lo_y), (hi_x, hi_y) = (pts.min(axis=0) - reach).tolist(), (pts.max(axis=0) + reach).tolist()
-    near = forecast.valid & (x >= lo_x) & (x <= hi_x) & (y >= lo_y) & (y <= hi_y)
-    idx = np.flatnonzero(near)
+    reach = np.maximum.reduceat(half.reshape(-1), _first_of_runs(n_agents) * n_t)  # (lines,) as half.max()
+    pts = np.concatenate([line.points for line in act_lines])
+    n_pts = np.array([len(line.points) for line in act_lines])
+    pt_first = _first_of_runs(n_pts)
+    lo = np.minimum.reduceat(pts, pt_first, axis=0) - reach[:, None]  # (lines, 2)
+    hi = np.maximum.reduceat(pts, pt_first, axis=0) + reach[:, None]
+    lo_a, hi_a = lo[agent_line][:, None], hi[agent_line][:, None]  # (A, 1, 2)
+    near = valid & (x >= lo_a[..., 0]) & (x <= hi_a[..., 0]) & (y >= lo_a[..., 1]) & (y <= hi_a[..., 1])
+    idx = np.flatnonzero(near)  # (states, flat)
     if len(idx):
-        cut = np.append(np.arange(0, len(pts) - 1, _LEAD_STRETCH), len(pts) - 1)
-        lo = np.minimum(np.minimum.reduceat(pts[:-1], cut[:-1]), pts[cut[1:]]) - reach  # (K, 2)
-        hi = np.maximum(np.maximum.reduceat(pts[:-1], cut[:-1]), pts[cut[1:]]) + reach
+        # stretches of _LEAD_STRETCH segments: points c .. c + _LEAD_STRETCH (or to the end) of each line
+        n_st = (n_pts - 2) // _LEAD_STRETCH + 1  # len(np.arange(0, n - 1, _LEAD_STRETCH))
+        st_line = np.repeat(np.arange(n_lines), n_st)
+        st_first = pt_first[st_line] + _LEAD_STRETCH * (
+            np.arange(int(n_st.sum())) - np.repeat(_first_of_runs(n_st), n_st)
+        )
+        st_last = np.minimum(st_first + _LEAD_STRETCH, (pt_first + n_pts - 1)[st_line])
+        # (np.minimum.reduceat runs to the next stretch's first point, or the next line's: the last point of
+        # a line's last stretch, which it contains)
+        st_lo = np.minimum(np.minimum.reduceat(pts, st_first, axis=0), pts[st_last]) - reach[st_line, None]
+        st_hi = np.maximum(np.maximum.reduceat(pts, st_first, axis=0), pts[st_last]) + reach[st_line, None]
+        width = int(n_st.max())
+        in_line = np.arange(width) < n_st[:, None]
+        box_lo, box_hi = np.full((n_lines, width, 2), np.inf), np.full((n_lines, width, 2), -np.inf)
+        box_lo[in_line], box_hi[in_line] = st_lo, st_hi  # (padding: empty boxes)
+        q_line = agent_line[idx // n_t]
         qx, qy = x.reshape(-1)[idx][:, None], y.reshape(-1)[idx][:, None]
-        in_box = (qx >= lo[:, 0]) & (qx <= hi[:, 0]) & (qy >= lo[:, 1]) & (qy <= hi[:, 1])  # (Q, K)
+        q_lo, q_hi = box_lo[q_line], box_hi[q_line]  # (Q, width, 2)
+        in_box = (qx >= q_lo[..., 0]) & (qx <= q_hi[..., 0]) & (qy >= q_lo[..., 1]) & (qy <= q_hi[..., 1])
         idx = idx[in_box.any(axis=1)]
     if len(idx) == 0:
-        return no_lead
-    s = np.full(near.size, np.nan)
-    lat = np.full(near.size, np.nan)
-    seg_heading = np.zeros(near.size)
-    s[idx], lat[idx], seg_heading[idx] = line.project(xy.reshape(-1, 2)[idx])
-    s, lat, seg_heading = s.reshape(near.shape), lat.reshape(near.shape), seg_heading.reshape(near.shape)
-    inside = forecast.valid & (np.abs(lat) < half) & (s > 0.0) & (s < path.s[-1] - 1e-6)
-    if not inside.any():
-        return no_lead
-    rear = np.where(inside, s - boxes[..., ForecastColumn.LENGTH] / 2.0, np.inf)
-    nearest = np.argmin(rear, axis=0)  # (41,)
-    cols = np.arange(rear.shape[1])
+        return out
+    point_start = np.append(0, np.cumsum(np.bincount(agent_line[idx // n_t], minlength=n_lines)))
+    s, lat, seg_heading = np.full(near.shape, np.nan), np.full(near.shape, np.nan), np.zeros(near.shape)
+    projected = _project_on_lines(boxes[..., :2].reshape(-1, 2)[idx], act_lines, point_start)
+    s.reshape(-1)[idx], lat.reshape(-1)[idx], seg_heading.reshape(-1)[idx] = projected
+    end = np.array([paths[k].s[-1] for k in act]) - 1e-6
+    inside = valid & (np.abs(lat) < half) & (s > 0.0) & (s < end[agent_line][:, None])
+    rear = np.where(inside, s - boxes[..., ForecastColumn.LENGTH] / 2.0, np.inf)  # (A, 41)
+    # the nearest rear per line and time step: the first least of its agents' (padded with inf)
+    agent_first = _first_of_runs(n_agents)
+    table = np.full((n_lines, int(n_agents.max()), n_t), np.inf)
+    table[agent_line, np.arange(len(agent_line)) - agent_first[agent_line]] = rear
+    nearest = agent_first[:, None] + np.argmin(table, axis=1)  # (lines, 41) the agent
+    cols = np.arange(n_t)
     lead_s = rear[nearest, cols]
-    vel = forecast.velocities_mps[nearest, cols]  # (41, 2)
+    vel = np.concatenate([forecasts[k].velocities_mps for k in act])[nearest, cols]  # (lines, 41, 2)
     h = seg_heading[nearest, cols]
-    lead_v = np.maximum(vel[:, 0] * np.cos(h) + vel[:, 1] * np.sin(h), 0.0)
+    lead_v = np.maximum(vel[..., 0] * np.cos(h) + vel[..., 1] * np.sin(h), 0.0)
     finite = np.isfinite(lead_s)
-    s_fine = np.interp(_T_FINE, _T_SIM, np.where(finite, lead_s, 1e9))
-    v_fine = np.interp(_T_FINE, _T_SIM, np.where(finite, lead_v, 0.0))
-    return np.where(s_fine > 1e8, np.inf, s_fine), v_fine
+    for i in np.flatnonzero(finite.any(axis=1)).tolist():
+        s_fine = np.interp(_T_FINE, _T_SIM, np.where(finite[i], lead_s[i], 1e9))
+        v_fine = np.interp(_T_FINE, _T_SIM, np.where(finite[i], lead_v[i], 0.0))
+        out[act[i]] = (np.where(s_fine > 1e8, np.inf, s_fine), v_fine)
+    return out
 
 
 @dataclass(frozen=True, eq=False)
@@ -413,20 +617,14 @@ class _Scene:
     The two paths (logged, and moved onto the lane centerline) and their speed limits are built once."""
 
     def __init__(
-        self,
-        logged: np.ndarray,
-        forecast: AgentForecast,
-        map_data: MapData | None,
-        pose: np.ndarray,
-        motion: _LoggedMotion,
+        self, forecast: AgentForecast, motion: _LoggedMotion, lane: Polyline | None, path: _Path
     ) -> None:
-        """``motion``: row ``k`` of :func:`_logged_motions` (of the logged drive as the scorer simulates it)."""
-        self.logged_states = motion.states.rows(slice(motion.row, motion.row + 1))
+        """``motion``: row ``k`` of :func:`_logged_motions` (of the logged drive as the scorer simulates it);
+        ``lane``: the lane centerline ahead (ego frame), if any; ``path``: the logged path
+        (:func:`_scenes` builds many scenes' at once)."""
+        self.logged_centres = motion.states.centers()[motion.row]  # (41, 2) logged footprint centres
         self.forecast = forecast
-        self.lane: Polyline | None = None  # the lane centerline ahead, ego frame
-        if map_data is not None and map_data.lanes:
-            ref_world = local_to_global_se2(pose, logged)[:, :2]
-            self.lane = lane_reference_path_in_ego_frame(map_data, pose, reference_world_xy=ref_world)
+        self.lane = lane
         k = motion.row
         self.v0 = float(motion.v0[k])
         self.speed_log_fine = motion.speed_fine[k]  # logged speed profile
@@ -434,38 +632,55 @@ class _Scene:
         self.speed_cap = float(motion.speed_cap[k])  # (never below the logged one)
         self.base_xy = motion.xy[k]  # logged path at 10 Hz
         self.base_heading = motion.states.heading_rad[k]
-        self._paths: dict[bool, _Path] = {}
+        self._paths: dict[bool, _Path] = {False: path}
         self.limits: dict[int, _PathLimits] = {}  # by id of the path (see _path_limits)
 
     def path(self, *, centred: bool = False) -> _Path:
         centred = centred and self.lane is not None
         if centred not in self._paths:
-            base = self.base_xy
-            heading = self.base_heading
-            if centred:
-                assert self.lane is not None
-                base = _recentred(base, self.lane, max(CENTRE_BLEND_MIN_M, 2.0 * self.v0))
-                heading = _heading_of_points(base, 0.0)
-                heading[0] = self.base_heading[0]
-            seg = segment_lengths(base).sum()
-            self._paths[centred] = _build_path(base, heading, self.lane, extension_m=0.4 * seg + 20.0)
+            assert self.lane is not None
+            base = _recentred(self.base_xy, self.lane, max(CENTRE_BLEND_MIN_M, 2.0 * self.v0))
+            heading = _headings_of_runs(base, np.array([len(base)]))
+            heading[0] = self.base_heading[0]
+            self._paths[centred] = _build_paths(base[None], heading[None], [self.lane])[0]
         return self._paths[centred]
 
+
+def _scenes(
+    logged: Sequence[np.ndarray],
+    forecasts: Sequence[AgentForecast],
+    map_data: MapData | None,
+    poses: np.ndarray,
+    motions: Sequence[_LoggedMotion],
+) -> list[_Scene]:
+    """The scenes of K keyframes (their (8, 3) logged futures, forecasts, (K, 3) world poses and rows of
+    :func:`_logged_motions`): the lanes ahead of all in one query, the logged paths built together."""
+    lanes: list[Polyline | None] = [None] * len(motions)
+    if map_data is not None and map_data.lanes:
+        refs = [local_to_global_se2(pose, future)[:, :2] for pose, future in zip(poses, logged)]
+        lanes = lane_reference_paths_in_ego_frame(map_data, poses, refs)
+    xy = np.stack([m.xy[m.row] for m in motions])
+    heading = np.stack([m.states.heading_rad[m.row] for m in motions])
+    return [
+        _Scene(forecast, motion, lane, path)
+        for forecast, motion, lane, path in zip(forecasts, motions, lanes, _build_paths(xy, heading, lanes))
+    ]
 
 
 def _path_limits(scene_paths: Sequence[tuple[_Scene, _Path]]) -> list[_PathLimits]:
     """The :class:`_PathLimits` of each (scene, one of its paths), computed once per path (kept in the scene),
-    the curve limits of the new ones together."""
+    those of the new ones together."""
     new: dict[int, tuple[_Scene, _Path]] = {}
     for sc, path in scene_paths:
         if id(path) not in sc.limits:
             new.setdefault(id(path), (sc, path))
-    for (sc, path), limit in zip(new.values(), _curve_speed_limits([path for _, path in new.values()])):
+    paths = [path for _, path in new.values()]
+    leads = _leads(paths, [sc.forecast for sc, _ in new.values()])
+    for (sc, path), limit, (lead, lead_speed) in zip(new.values(), _curve_speed_limits(paths), leads):
         slope = np.zeros(len(limit))
         with np.errstate(invalid="ignore"):
             slope[:-1] = (limit[1:] - limit[:-1]) / _CURVE_GRID_M
         slope[~np.isfinite(slope)] = 0.0  # an unlimited path: np.interp gives inf, so does 0 * d + inf
-        lead, lead_speed = _lead(path, sc.forecast)
         speed2 = lead_speed * lead_speed  # (as the tracker squares)
         sc.limits[id(path)] = _PathLimits(limit, slope, lead, speed2)
     return [sc.limits[id(path)] for sc, path in scene_paths]
@@ -517,8 +732,8 @@ def _retime(jobs: Sequence[tuple[_Scene, _Family]]) -> list[np.ndarray]:
             flat_slope.append(lim.curve_slope)
             n_flat += len(lim.curve_limit)
     curve_limit_flat, curve_slope_flat = np.concatenate(flat_limit), np.concatenate(flat_slope)
-    table_at = per_row([float(tables[id(lim)]) for lim in limits])
-    table_last = per_row([float(len(lim.curve_limit) - 1) for lim in limits])
+    table_at = np.repeat([tables[id(lim)] for lim in limits], sizes)
+    table_last = np.repeat([len(lim.curve_limit) - 1 for lim in limits], sizes)
     lead = per_row([lim.lead for lim in limits]).T.copy()  # (T, C)
     lead_speed2 = per_row([lim.lead_speed2 for lim in limits]).T.copy()
     any_lead = np.isfinite(lead).any(axis=1)  # (T,) a step where some row has a lead
@@ -551,22 +766,22 @@ def _retime(jobs: Sequence[tuple[_Scene, _Family]]) -> list[np.ndarray]:
     accel_hi = np.maximum(MAX_ACCEL_MPS2 - a_ref, 0.0)
     s = np.zeros(c)
     v = per_row([sc.v0 for sc in scenes])
-    s_knots = np.zeros((c, len(_KNOT_IDX)))
-    knot_of = {int(i): k for k, i in enumerate(_KNOT_IDX)}
+    s_steps = np.empty((n_t, c))  # s at every step
+    s_steps[0] = s
     wanted_prev = np.zeros(c)
     offset = np.zeros(c)  # v - v_ref
     a_off = np.zeros(c)  # its rate of change
     stopped = np.zeros(c, dtype=bool)
+    halted = False  # (stopped.any())
+    half_dt = 0.5 * _DT  # ((v + v_new) * half_dt is 0.5 * (v + v_new) * _DT: a power-of-two factor is exact)
     for i in range(1, n_t):
-        # the curve limit at s: np.interp on the path's grid of k * 0.5 m, with np.interp's arithmetic
-        cell = np.floor(s / _CURVE_GRID_M)
-        at = np.clip(cell, 0.0, table_last)
-        k_flat = (table_at + at).astype(np.intp)
-        y0 = curve_limit_flat[k_flat]
-        x0 = at * _CURVE_GRID_M
-        ends_here = (cell >= table_last) | (cell < 0.0) | (s == x0)
-        curve = np.where(ends_here, y0, curve_slope_flat[k_flat] * (s - x0) + y0)
-        want = np.minimum(wanted_cap[i], curve)
+        # the curve limit at s: np.interp on the path's grid of k * 0.5 m, with its arithmetic, slope * (s - x0)
+        # + y0 from the grid point at or before s (s is never negative: no speed is) -- at a grid point, and
+        # past the last one (whose slope is 0), that is y0 itself, as np.interp has it
+        at = np.minimum((s / _CURVE_GRID_M).astype(np.intp), table_last)  # (the grid point, at most the last)
+        k = table_at + at
+        y0, slope, x0 = curve_limit_flat[k], curve_slope_flat[k], at * _CURVE_GRID_M
+        want = np.minimum(wanted_cap[i], slope * (s - x0) + y0)
         if any_lead[i]:
             # sqrt(v_ahead^2 + 2 b d + (b T)^2) - b T: fast enough to stop behind whatever is ahead if it
             # braked at b, braking at (just under) b towards a standing obstacle, an exponential approach
@@ -585,15 +800,21 @@ def _retime(jobs: Sequence[tuple[_Scene, _Family]]) -> list[np.ndarray]:
         a_off = np.minimum(np.maximum(command, a_off - jerk_step), a_off + jerk_step)
         offset = offset + a_off * _DT
         v_new = v_ref[i] + offset
-        stopped = (v_new <= 0.0) | (stopped & (want < HALT_RELEASE_MPS))  # once halted, stay until released
-        if stopped.any():
+        if halted:  # once halted, stay until released
+            stopped = (v_new <= 0.0) | (stopped & (want < HALT_RELEASE_MPS))
+        else:
+            stopped = v_new <= 0.0
+        halted = bool(np.count_nonzero(stopped))  # (stopped.any(), cheaper)
+        if halted:
             offset = np.where(stopped, -v_ref[i], offset)
             a_off = np.where(stopped, -a_ref[i], a_off)
             v_new = np.where(stopped, 0.0, v_new)
-        s = np.minimum(s + 0.5 * (v + v_new) * _DT, stop)
+        s = s + (v + v_new) * half_dt
+        if has_stop:
+            s = np.minimum(s, stop)
+        s_steps[i] = s
         v = v_new
-        if i in knot_of:
-            s_knots[:, knot_of[i]] = s
+    s_knots = s_steps[_KNOT_IDX].T  # (C, 8)
     # the poses at the knots, each path (most are shared by several families of a keyframe) sampled once
     rows_of_path: dict[int, list[int]] = {}
     for k, path in enumerate(paths):
@@ -623,91 +844,122 @@ def _blends(combos: tuple[tuple[float, float], ...]) -> np.ndarray:
     return out
 
 
-def _aggressive(scene: _Scene, scales: Sequence[float], blends: Sequence[float], fallback: bool) -> _Family:
-    path = scene.path()
+def _aggressive(
+    scenes: Sequence[_Scene],
+    speed: np.ndarray,
+    scales: Sequence[float],
+    blends: Sequence[float],
+    fallback: bool,
+) -> list[_Family]:
+    """The ``speed_scale`` family of each scene (``speed``: (K, len(_T_FINE)) their logged speed profiles)."""
     combos = tuple((a, b) for a in scales for b in blends)
-    return _Family(
-        Style.AGGRESSIVE,
-        "speed_scale_fallback" if fallback else "speed_scale",
-        [
-            {
-                "scale": a,
-                "blend_s": b,
-                "headway_s": AGGRESSIVE_HEADWAY_S,
-                "extended_along_lane": float(path.extended_along_lane),
-            }
+    targets = speed[:, None] * _blends(combos)  # (K, C, T)
+    headway = np.full(len(combos), AGGRESSIVE_HEADWAY_S)
+    params = {  # (shared by the scenes alike: nothing changes a family's parameters)
+        along: [
+            {"scale": a, "blend_s": b, "headway_s": AGGRESSIVE_HEADWAY_S, "extended_along_lane": float(along)}
             for a, b in combos
-        ],
-        scene.speed_log_fine * _blends(combos),
-        np.full(len(combos), AGGRESSIVE_HEADWAY_S),
-        fallback=fallback,
-    )
-
-
-def _gap_keep(scene: _Scene, scales: Sequence[float], blend_s: float, fallback: bool) -> _Family:
-    combos = [(b, h) for b in scales for h in CONSERVATIVE_HEADWAYS_S]
-    return _Family(
-        Style.CONSERVATIVE,
-        "gap_keep_fallback" if fallback else "gap_keep",
-        [{"scale": b, "blend_s": blend_s, "headway_s": h} for b, h in combos],
-        scene.speed_log_fine * _blends(tuple((b, blend_s) for b, _ in combos)),
-        np.array([h for _, h in combos]),
-        stage=1,
-        fallback=fallback,
-    )
-
-
-def _decel_centre(scene: _Scene) -> _Family:
-    centred = scene.lane is not None
-    out_targets, params = [], []
-    for frac in DECEL_FINAL_FRACTIONS:
-        dv = scene.v0 * (1.0 - frac)
-        duration = max(1.5, 1.5 * dv / DECEL_PEAK_MPS2)
-        profile = scene.v0 - dv * smoothstep(_T_FINE / duration)
-        out_targets.append(np.minimum(profile, scene.speed_log_fine))
-        params.append(
-            {"final_speed_fraction": frac, "decel_s": duration, "centred": float(centred), "headway_s": 2.0}
+        ]
+        for along in (False, True)
+    }
+    rule = "speed_scale_fallback" if fallback else "speed_scale"
+    return [
+        _Family(
+            Style.AGGRESSIVE, rule, params[sc.path().extended_along_lane], target, headway, fallback=fallback
         )
-    return _Family(
-        Style.CONSERVATIVE,
-        "decel_centre",
-        params,
-        np.stack(out_targets),
-        np.full(len(params), 2.0),
-        centred=centred,
-        stage=2,
-    )
+        for sc, target in zip(scenes, targets)
+    ]
 
 
-def _truncate(scene: _Scene) -> _Family:
-    """Stop early along the logged path: where braking at b (1.5-3 m/s^2) from now would stop the car, and at
-    80 / 60 % of the logged distance; only stops short of the logged end are truncations."""
-    path = scene.path()
-    logged_len = path.logged_end_m
-    options: list[tuple[float, float]] = []  # (stop distance, braking deceleration)
-    for b in TRUNCATE_DECELS_MPS2:
-        d = (
-            scene.v0**2 / (2.0 * b) + scene.v0 * STOP_APPROACH_S
-        )  # where the approach law from v0 comes to rest
-        if d < 0.95 * logged_len:
-            options.append((d, b))
-    options += [(f * logged_len, STOP_DECEL_MPS2) for f in STOP_FRACTIONS]
-    stops = np.array([d for d, _ in options])
-    decels = np.array([b for _, b in options])
-    fraction = stops / logged_len if logged_len > 1e-6 else np.zeros(len(options))
-    return _Family(
-        Style.CONSERVATIVE,
-        "truncate",
-        [
-            {"stop_distance_m": float(d), "stop_fraction": float(f), "stop_decel_mps2": float(b)}
-            for d, f, b in zip(stops, fraction, decels)
-        ],
-        np.repeat(scene.speed_log_fine[None], len(options), axis=0),
-        np.full(len(options), 2.0),
-        stop_m=stops,
-        stop_decel_mps2=decels,
-        stage=3,
-    )
+def _gap_keep(speed: np.ndarray, scales: Sequence[float], blend_s: float, fallback: bool) -> list[_Family]:
+    """The ``gap_keep`` family of each scene (``speed``: (K, len(_T_FINE)) their logged speed profiles)."""
+    combos = [(b, h) for b in scales for h in CONSERVATIVE_HEADWAYS_S]
+    targets = speed[:, None] * _blends(tuple((b, blend_s) for b, _ in combos))  # (K, C, T)
+    headway = np.array([h for _, h in combos])
+    params = [{"scale": b, "blend_s": blend_s, "headway_s": h} for b, h in combos]  # (shared)
+    rule = "gap_keep_fallback" if fallback else "gap_keep"
+    return [
+        _Family(Style.CONSERVATIVE, rule, params, target, headway, stage=1, fallback=fallback)
+        for target in targets
+    ]
+
+
+def _decel_centre(scenes: Sequence[_Scene], speed: np.ndarray) -> list[_Family]:
+    """The ``decel_centre`` family of each scene (``speed``: (K, len(_T_FINE)) their logged speed profiles)."""
+    v0 = np.array([sc.v0 for sc in scenes])[:, None]  # (K, 1)
+    fractions = np.array(DECEL_FINAL_FRACTIONS)
+    dv = v0 * (1.0 - fractions)  # (K, 3)
+    duration = np.maximum(1.5, 1.5 * dv / DECEL_PEAK_MPS2)
+    profile = v0[..., None] - dv[..., None] * smoothstep(_T_FINE / duration[..., None])  # (K, 3, T)
+    targets = np.minimum(profile, speed[:, None])
+    headway = np.full(len(fractions), 2.0)
+    out = []
+    for sc, target, durations in zip(scenes, targets, duration.tolist()):
+        centred = sc.lane is not None
+        params = [
+            {"final_speed_fraction": frac, "decel_s": d, "centred": float(centred), "headway_s": 2.0}
+            for frac, d in zip(DECEL_FINAL_FRACTIONS, durations)
+        ]
+        out.append(
+            _Family(Style.CONSERVATIVE, "decel_centre", params, target, headway, centred=centred, stage=2)
+        )
+    return out
+
+
+def _truncate(scenes: Sequence[_Scene], speed: np.ndarray) -> list[_Family]:
+    """The ``truncate`` family of each scene (``speed``: (K, len(_T_FINE)) their logged speed profiles): stop
+    early along the logged path, where braking at b (1.5-3 m/s^2) from now would stop the car, and at 80 / 60 %
+    of the logged distance; only stops short of the logged end are truncations."""
+    v0 = np.array([sc.v0 for sc in scenes])[:, None]  # (K, 1)
+    logged_m = np.array([sc.path().logged_end_m for sc in scenes])[:, None]
+    v0_sq = np.array([sc.v0**2 for sc in scenes])[:, None]  # (a float's ** 2 is pow(), not always v0 * v0)
+    rest = v0_sq / (2.0 * np.array(TRUNCATE_DECELS_MPS2)) + v0 * STOP_APPROACH_S  # (K, 4) where the car rests
+    stops = np.concatenate([rest, logged_m * np.array(STOP_FRACTIONS)], axis=1)  # (K, 6)
+    decels = np.array([*TRUNCATE_DECELS_MPS2] + [STOP_DECEL_MPS2] * len(STOP_FRACTIONS))
+    chosen = np.ones(stops.shape, dtype=bool)
+    chosen[:, : len(TRUNCATE_DECELS_MPS2)] = rest < 0.95 * logged_m
+    with np.errstate(divide="ignore", invalid="ignore"):
+        fractions = np.where(logged_m > 1e-6, stops / logged_m, 0.0)
+    targets = np.repeat(speed[:, None], stops.shape[1], axis=1)  # (K, 6, T): the logged profile in each row
+    headway = np.full(stops.shape[1], 2.0)
+    out = []
+    for target, stop, fraction, keep in zip(targets, stops, fractions, chosen):
+        stop_m, decel = stop[keep], decels[keep]
+        params = [
+            {"stop_distance_m": d, "stop_fraction": f, "stop_decel_mps2": b}
+            for d, f, b in zip(stop_m.tolist(), fraction[keep].tolist(), decel.tolist())
+        ]
+        n = len(params)
+        out.append(
+            _Family(
+                Style.CONSERVATIVE,
+                "truncate",
+                params,
+                target[:n],
+                headway[:n],
+                stop_m=stop_m,
+                stop_decel_mps2=decel,
+                stage=3,
+            )
+        )
+    return out
+
+
+def _families(scenes: Sequence[_Scene]) -> list[list[_Family]]:
+    """Each scene's candidate families, in pool order, their target profiles computed for all scenes at once
+    (the path moved onto the lane, ``decel_centre``'s, is only built when the family is driven)."""
+    speed = np.stack([sc.speed_log_fine for sc in scenes]) if scenes else np.zeros((0, len(_T_FINE)))
+    return [
+        list(families)
+        for families in zip(
+            _aggressive(scenes, speed, AGGRESSIVE_SCALES, AGGRESSIVE_BLEND_S, fallback=False),
+            _aggressive(scenes, speed, AGGRESSIVE_FALLBACK_SCALES, (FALLBACK_BLEND_S,), fallback=True),
+            _gap_keep(speed, CONSERVATIVE_SCALES, CONSERVATIVE_BLEND_S, fallback=False),
+            _decel_centre(scenes, speed),
+            _truncate(scenes, speed),
+            _gap_keep(speed, CONSERVATIVE_FALLBACK_SCALES, FALLBACK_BLEND_S, fallback=True),
+        )
+    ]
 
 
 # -- selection -----------------------------------------------------------------------------------------------
@@ -781,35 +1033,42 @@ class _Keyframe:
         use_map: MapData | None,
         pose: np.ndarray,
         scorer: ScorerMode,
-        motion: _LoggedMotion | None = None,
+        scene: _Scene | None = None,
+        families: list[_Family] | None = None,
     ) -> None:
-        """``motion``: the keyframe's row of :func:`_logged_motions`, when already known."""
+        """``scene``, ``families``: the keyframe's, when already built (:func:`_scenes` and :func:`_families`
+        build many keyframes' at once)."""
         self.token, self.timestamp_ns, self.ego, self.logged = token, timestamp_ns, ego, logged
         self.forecast, self.map, self.pose, self.scorer = forecast, use_map, pose, scorer
-        if motion is None:
+        if scene is None:
             motion = _logged_motions([ego], simulate(logged[None], ego))[0]
-        scene = _Scene(logged, forecast, use_map, pose, motion)
+            scene = _scenes([logged], [forecast], use_map, np.asarray(pose)[None], [motion])[0]
         self.scene = scene
-        # (_decel_centre's path, moved onto the lane, is only built when the family is driven)
-        self.families = [
-            _aggressive(scene, AGGRESSIVE_SCALES, AGGRESSIVE_BLEND_S, fallback=False),
-            _aggressive(scene, AGGRESSIVE_FALLBACK_SCALES, (FALLBACK_BLEND_S,), fallback=True),
-            _gap_keep(scene, CONSERVATIVE_SCALES, CONSERVATIVE_BLEND_S, fallback=False),
-            _decel_centre(scene),
-            _truncate(scene),
-            _gap_keep(scene, CONSERVATIVE_FALLBACK_SCALES, FALLBACK_BLEND_S, fallback=True),
-        ]
+        self.families = _families([scene])[0] if families is None else families
         self.layout = _layout(tuple(fam.kind for fam in self.families))
+        self._logged_progress_m: float | None = None  # (logged_progress_m)
 
-    @cached_property
+    @property
     def logged_progress_m(self) -> float:
-        """The logged drive's raw progress, measured as the scorer measures it: what EP is relative to."""
-        states = self.scene.logged_states
-        return float(
-            raw_progress_of_states(
-                states, self.ego, map=self.map, world_pose_se2=self.pose, reference_poses=self.logged
-            )[0]
-        )
+        """The logged drive's raw progress, measured as the scorer measures it: what EP is relative to
+        (:func:`_measure_logged_progress` measures it for many keyframes at once)."""
+        if self._logged_progress_m is None:
+            _measure_logged_progress([self])
+        assert self._logged_progress_m is not None
+        return self._logged_progress_m
+
+
+def _measure_logged_progress(kfs: Sequence[_Keyframe]) -> None:
+    """The :attr:`_Keyframe.logged_progress_m` of the keyframes not measured yet, all in one call: each
+    along its own reference path (``pdm.raw_progress_of_states``' path, from the scorer's memo), as
+    ``metrics.progress_of_scenes`` measures many scenes."""
+    todo = [kf for kf in kfs if kf._logged_progress_m is None]
+    if not todo:
+        return
+    paths = [_reference_path(kf.map, kf.pose, kf.logged)[0] for kf in todo]
+    centres = np.stack([kf.scene.logged_centres for kf in todo])
+    for kf, progress in zip(todo, progress_of_scenes(centres, paths, np.arange(len(todo) + 1)).tolist()):
+        kf._logged_progress_m = progress
 
 
 def _choose_all(kfs: Sequence[_Keyframe]) -> list[StylePool]:
@@ -887,6 +1146,7 @@ def _score(
     """Score the candidates ``rows`` (None: all) of each keyframe's pool ((N, 8, 3) ``poses``), every keyframe
     in one call. The whole pool is simulated with them: a candidate's states round as they do when its whole
     pool is scored."""
+    _measure_logged_progress(kfs)
     scenes = [
         ScoringScene(p, kf.ego, kf.forecast, kf.pose, kf.logged, kf.logged_progress_m, rows=r)
         for kf, p, r in zip(kfs, poses, rows)
@@ -957,7 +1217,9 @@ def _keep(kf: _Keyframe, poses: np.ndarray, features: np.ndarray, result: ScoreR
             _candidate(kf, agg_idx, poses).params["scale"],
         )
         if not len(fb_ok):
-            log.info("style pool %s: even the mildest aggressive fallback fails comfort", token)  # (ComfortTally)
+            log.info(
+                "style pool %s: even the mildest aggressive fallback fails comfort", token
+            )  # (ComfortTally)
 
     # conservative: the first cascade stage with a clean comfortable candidate
     con_idx = -1
@@ -986,7 +1248,12 @@ def _keep(kf: _Keyframe, poses: np.ndarray, features: np.ndarray, result: ScoreR
         _to_style_trajectory(con, result.as_dict(con_idx), features[con_idx]),
     )
     log.debug(
-        "style pool %s: aggressive %s %s, conservative %s %s", token, agg.rule, agg.params, con.rule, con.params
+        "style pool %s: aggressive %s %s, conservative %s %s",
+        token,
+        agg.rule,
+        agg.params,
+        con.rule,
+        con.params,
     )
     return StylePool(kf.timestamp_ns, token, trajectories, scorer=str(kf.scorer))
 
@@ -1037,18 +1304,22 @@ def style_pools_for_sequence(
             forecasts = oracle.forecasts(chunk, TRAJ_STEPS)
         else:
             forecasts = causal_forecasts([agents[i] for i in chunk])
-        if use_map is not None and use_map.lanes:
-            # the keyframes' lanes all at once: each _Scene then finds its own in the memo
-            lane_reference_paths_in_ego_frame(
-                use_map,
-                np.stack([ego.world_pose_se2 for ego in egos]),
-                [local_to_global_se2(ego.world_pose_se2, future)[:, :2] for ego, future in zip(egos, logged)],
-            )
+        poses = np.stack([ego.world_pose_se2 for ego in egos])
+        scenes = _scenes(logged, forecasts, use_map, poses, motions)
         kfs = [
             _Keyframe(
-                ego.token, int(ego.timestamp_ns), ego, logged[k], forecast, use_map, ego.world_pose_se2, mode, motion
+                ego.token,
+                int(ego.timestamp_ns),
+                ego,
+                logged[k],
+                forecasts[k],
+                use_map,
+                poses[k],
+                mode,
+                sc,
+                fams,
             )
-            for k, (ego, forecast, motion) in enumerate(zip(egos, forecasts, motions))
+            for k, (ego, sc, fams) in enumerate(zip(egos, scenes, _families(scenes)))
         ]
         for i, pool in zip(chunk, _choose_all(kfs)):
             out[i] = pool

@@ -58,15 +58,14 @@ from d3moe_logs.scoring import (
 )
 from d3moe_logs.scoring.constants import EGO_FRONT_LENGTH_M, EGO_HALF_WIDTH_M, SIM_DT_S
 from d3moe_logs.scoring.forecast import OracleFrames, causal_forecasts
-from d3moe_logs.scoring.metrics import _nearest_segments, progress_of_scenes
+from d3moe_logs.scoring.metrics import progress_of_scenes
 from d3moe_logs.scoring.paths import (
-    _DENSE_PROJECT_ELEMENTS,
-    _PROJECT_MARGIN_M,
     Polyline,
     lane_reference_paths_in_ego_frame,
+    project_on_polylines,
     segment_lengths,
 )
-from d3moe_logs.scoring.pdm import ScoringScene, _reference_path, score_scenes
+from d3moe_logs.scoring.pdm import ScoringScene, _reference_paths, score_scenes
 from d3moe_logs.scoring.simulate import SimulatedStates, simulate_scenes, smoothstep
 
 log = logging.getLogger(__name__)
@@ -228,60 +227,6 @@ def _headings_of_runs(xy: np.ndarray, counts: np.ndarray) -> np.ndarray:
     return out
 
 
-def _project_on_lines(
-    points: np.ndarray, lines: Sequence[Polyline], point_start: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """:meth:`Polyline.project` of the (P, 2) ``points`` -- points ``point_start[k]:point_start[k + 1]`` on
-    ``lines[k]`` --, bit for bit, all lines in one pass: (arc length, signed lateral offset, heading of the
-    segment projected onto), (P,) each.
-
-    Each line's points are searched as ``project`` searches them (``metrics.arc_lengths_on_paths`` reads its
-    thresholds alike): every segment when there are few points x segments, else the segments near the
-    points' bounding box first and, for a point farther than that margin from the nearest of those, every
-    segment; the nearest segment is the first one at the least distance. The offset and the heading are that
-    segment's, from ``project``'s arithmetic."""
-    if len(points) == 0:
-        return np.zeros(0), np.zeros(0), np.zeros(0)
-    n_lines = len(lines)
-    n_pts = np.diff(point_start)
-    n_seg = np.array([len(line.points) - 1 for line in lines], dtype=np.int64)
-    a = np.concatenate([line.points[:-1] for line in lines])  # (S, 2) every line's segments, in order
-    b = np.concatenate([line.points[1:] for line in lines])
-    d = b - a
-    len2 = np.einsum("sk,sk->s", d, d)
-    start_m = np.concatenate([line.cumulative_m[:-1] for line in lines])  # arc length at each segment's start
-    line_of_seg = np.repeat(np.arange(n_lines), n_seg)
-    line_of_point = np.repeat(np.arange(n_lines), n_pts)
-    every = n_pts * n_seg <= _DENSE_PROJECT_ELEMENTS  # (lines,) searched in every segment
-    searched = every[line_of_seg]
-    if not every.all():
-        # the segments near each line's points: their bounding boxes meet the points' grown by the margin
-        lo = np.full((n_lines, 2), np.nan)
-        hi = np.full((n_lines, 2), np.nan)
-        with_points = n_pts > 0
-        firsts = point_start[:-1][with_points]
-        lo[with_points] = np.minimum.reduceat(points, firsts, axis=0) - _PROJECT_MARGIN_M
-        hi[with_points] = np.maximum.reduceat(points, firsts, axis=0) + _PROJECT_MARGIN_M
-        near = np.all((np.maximum(a, b) >= lo[line_of_seg]) & (np.minimum(a, b) <= hi[line_of_seg]), axis=1)
-        n_near = np.bincount(line_of_seg[near], minlength=n_lines)
-        every |= (n_near == 0) | (n_near == n_seg)  # (none near, or all: every segment)
-        searched = near | every[line_of_seg]
-    segments = (line_of_seg, *np.ascontiguousarray(a.T), *np.ascontiguousarray(d.T), len2)
-    seg, u, dist2 = _nearest_segments(points, line_of_point, searched, segments)
-    again = np.flatnonzero(~every[line_of_point] & (np.sqrt(dist2) > _PROJECT_MARGIN_M))
-    if len(again):
-        everywhere = np.ones(len(a), dtype=bool)
-        seg[again], u[again], dist2[again] = _nearest_segments(
-            points[again], line_of_point[again], everywhere, segments
-        )
-    ds = d[seg]
-    off_x = (points[:, 0] - a[seg, 0]) - u * ds[:, 0]
-    off_y = (points[:, 1] - a[seg, 1]) - u * ds[:, 1]
-    cross = ds[:, 0] * off_y - ds[:, 1] * off_x
-    s = start_m[seg] + u * np.sqrt(len2[seg])
-    return s, np.sign(cross) * np.sqrt(dist2), np.arctan2(ds[:, 1], ds[:, 0])
-
-
 def _build_paths(
     base_xy: np.ndarray, base_heading: np.ndarray, lanes: Sequence[Polyline | None]
 ) -> list[_Path]:
@@ -317,7 +262,7 @@ def _build_paths(
     with_lane = [k for k, lane in enumerate(lanes) if lane is not None]
     if with_lane:
         lines = [lane for lane in lanes if lane is not None]
-        s_c, lat_c, h_c = _project_on_lines(end_xy[with_lane], lines, np.arange(len(with_lane) + 1))
+        s_c, lat_c, h_c = project_on_polylines(end_xy[with_lane], lines, np.arange(len(with_lane) + 1))
         meets = (np.abs(lat_c) < 2.5) & (np.abs(wrap_angle(end_h[with_lane] - h_c)) < np.radians(45.0))
         along_lane[with_lane] = meets
         # along the lane: its points at the end's arc length + u (as Polyline.interpolate finds them), moved
@@ -463,7 +408,7 @@ def _leads(paths: Sequence[_Path], forecasts: Sequence[AgentForecast]) -> list[t
         return out
     point_start = np.append(0, np.cumsum(np.bincount(agent_line[idx // n_t], minlength=n_lines)))
     s, lat, seg_heading = np.full(near.shape, np.nan), np.full(near.shape, np.nan), np.zeros(near.shape)
-    projected = _project_on_lines(boxes[..., :2].reshape(-1, 2)[idx], act_lines, point_start)
+    projected = project_on_polylines(boxes[..., :2].reshape(-1, 2)[idx], act_lines, point_start)
     s.reshape(-1)[idx], lat.reshape(-1)[idx], seg_heading.reshape(-1)[idx] = projected
     end = np.array([paths[k].s[-1] for k in act]) - 1e-6
     inside = valid & (np.abs(lat) < half) & (s > 0.0) & (s < end[agent_line][:, None])
@@ -1065,7 +1010,8 @@ def _measure_logged_progress(kfs: Sequence[_Keyframe]) -> None:
     todo = [kf for kf in kfs if kf._logged_progress_m is None]
     if not todo:
         return
-    paths = [_reference_path(kf.map, kf.pose, kf.logged)[0] for kf in todo]
+    references = _reference_paths(todo[0].map, np.stack([kf.pose for kf in todo]), [kf.logged for kf in todo])
+    paths = [path for path, _, _ in references]
     centres = np.stack([kf.scene.logged_centres for kf in todo])
     for kf, progress in zip(todo, progress_of_scenes(centres, paths, np.arange(len(todo) + 1)).tolist()):
         kf._logged_progress_m = progress

@@ -717,8 +717,8 @@ def test_scoring_some_rows_gives_them_what_scoring_all_gives() -> None:
 
 # -- the batched scorer agrees with the plain, one-scene definitions ----------------------------------------
 def test_blockwise_products_of_stacked_inputs_and_placed_rows_equal_block_by_block() -> None:
-    """One stacked matmul per block size, and products of some rows only, give each row the bits of its own
-    block's product."""
+    """Products of stacked inputs block by block, and products of some rows only, give each row the bits of
+    its own block's product."""
     from d3moe_logs.scoring.simulate import blockwise_matmul, min_jerk_operator
 
     rng = np.random.default_rng(0)
@@ -794,7 +794,7 @@ def test_progress_of_scenes_equals_projecting_each_scene_alone(
         if sizes[k]:
             centres[row_start[k], -1] += 500.0  # far from every segment near the others
     for dense_below in (paths._DENSE_PROJECT_ELEMENTS, 0):
-        monkeypatch.setattr(metrics, "_DENSE_PROJECT_ELEMENTS", dense_below)
+        monkeypatch.setattr(paths, "_DENSE_PROJECT_ELEMENTS", dense_below)
         got = metrics.progress_of_scenes(centres, paths_, row_start)
         want = np.concatenate(
             [_plain_progress(centres[a:b], path) for path, a, b in zip(paths_, row_start[:-1], row_start[1:])]
@@ -962,3 +962,125 @@ def test_scenes_far_from_the_lanes_or_on_a_map_without_lanes_score_as_alone() ->
             for key in ("nc", "dac", "ddc", "lk", "ep", "ttc", "comfort", "pdms", "progress_m"):
                 assert np.array_equal(getattr(alone, key), getattr(got, key), equal_nan=True), key
             assert alone.ep_normaliser_m == got.ep_normaliser_m
+
+
+# -- batched nearest segments, pose lines and raw progress agree with their one-at-a-time definitions --------
+def _plain_nearest(
+    lines: list[Polyline], points: np.ndarray, line_of_point: np.ndarray, searched: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Point by point, np.argmin over the searched segments of its polyline (Polyline.project's arithmetic)."""
+    first = np.cumsum([0] + [len(line.points) - 1 for line in lines])
+    seg_out, u_out, dist2_out = [], [], []
+    for p, k in zip(points, line_of_point.tolist()):
+        line = lines[k]
+        local = np.flatnonzero(searched[first[k] : first[k + 1]])
+        a = line.points[:-1][local]
+        d = line.points[1:][local] - a
+        rel_x, rel_y = p[0] - a[:, 0], p[1] - a[:, 1]
+        along = (rel_x * d[:, 0] + rel_y * d[:, 1]) / np.einsum("sk,sk->s", d, d)
+        u = np.minimum(np.maximum(along, 0.0), 1.0)
+        off_x, off_y = rel_x - u * d[:, 0], rel_y - u * d[:, 1]
+        dist2 = off_x * off_x + off_y * off_y
+        best = int(np.argmin(dist2))
+        seg_out.append(first[k] + local[best])
+        u_out.append(u[best])
+        dist2_out.append(dist2[best])
+    return np.array(seg_out, dtype=np.int64), np.array(u_out), np.array(dist2_out)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_polyline_segments_nearest_and_within_equal_searching_every_segment(seed: int) -> None:
+    """Points on vertices (ties between segments), near and far, repeated, not finite; every segment searched
+    or a few per polyline: the first nearest searched segment and its squared distance, bit for bit."""
+    rng = np.random.default_rng(seed)
+    lines = _random_polylines(rng, 6)
+    segments = paths.PolylineSegments(lines)
+    n_seg = sum(len(line.points) - 1 for line in lines)
+    line_of_point = rng.integers(0, len(lines), 400)
+    anchors = np.stack([lines[k].points[rng.integers(0, len(lines[k].points))] for k in line_of_point])
+    points = anchors + rng.normal(0.0, 1.0, (400, 2)) * rng.choice([0.0, 0.3, 5.0, 80.0], (400, 1))
+    points[:5] = [[np.nan, 0.0], [np.inf, 1.0], [-np.inf, np.inf], [1e7, -1e7], [0.0, 0.0]]
+    points[5:15] = points[15:25]  # the same point twice
+    line_of_point[5:15] = line_of_point[15:25]
+    for searched in (np.ones(n_seg, dtype=bool), rng.random(n_seg) < 0.2):
+        searched[np.cumsum([0] + [len(line.points) - 1 for line in lines])[:-1]] = True  # each has one
+        with np.errstate(invalid="ignore"):  # (the points that are not finite)
+            got = segments.nearest(points, line_of_point, searched)
+            want = _plain_nearest(lines, points, line_of_point, searched)
+            for g, w in zip(got, want):
+                assert g.tobytes() == w.tobytes()
+            for radius in (0.0, 0.5, 3.0):
+                within = segments.within(points, line_of_point, searched, radius)
+                np.testing.assert_array_equal(within, want[2] <= radius * radius)
+
+
+def _plain_pose_line(poses: np.ndarray, point_offset_m: float) -> Polyline | None:
+    full = np.concatenate([np.zeros((1, 3)), np.asarray(poses, dtype=np.float64).reshape(-1, 3)])
+    pts = full[:, :2] + point_offset_m * np.stack([np.cos(full[:, 2]), np.sin(full[:, 2])], axis=-1)
+    line = Polyline.from_points(pts)
+    return None if line is None or line.length_m < 0.5 else line
+
+
+def test_pose_lines_equal_each_pose_line() -> None:
+    """Regular drives, a standstill (no line), a short creep (shorter than 0.5 m), NaN, other lengths."""
+    rng = np.random.default_rng(8)
+    drives = [np.cumsum(rng.uniform(0.0, 3.0, (8, 3)), axis=0) * [1.0, 0.2, 0.05] for _ in range(4)]
+    creep = np.zeros((8, 3))
+    creep[:, 0] = np.linspace(0.01, 0.3, 8)
+    with_nan = drives[0].copy()
+    with_nan[3, 1] = np.nan
+    trajectories = [*drives, np.zeros((8, 3)), creep, with_nan, drives[1][:3], drives[2][:1]]
+    assert paths.pose_lines([]) == []
+    for offset in (0.0, EGO_REAR_AXLE_TO_CENTER_M):
+        got = paths.pose_lines(trajectories, point_offset_m=offset)
+        for line, poses in zip(got, trajectories):
+            want = _plain_pose_line(poses, offset)
+            assert (line is None) == (want is None)
+            if line is not None and want is not None:
+                assert line.points.tobytes() == want.points.tobytes()
+                assert line.cumulative_m.tobytes() == want.cumulative_m.tobytes()
+        assert got[4] is None and got[5] is None and got[0] is not None
+
+
+def test_raw_progress_of_scenes_equals_each_scene_alone() -> None:
+    """Scenes on and off the lanes, with and without reference poses, one asked twice, on a map and without:
+    each scene's raw progress, bit for bit, as raw_progress_of_states gives it alone."""
+    from d3moe_logs.scoring import pdm
+    from d3moe_logs.scoring.pdm import raw_progress_of_scenes, raw_progress_of_states
+    from d3moe_logs.scoring.simulate import simulate_scenes
+
+    rng = np.random.default_rng(6)
+    sizes = [4, 0, 3, 5, 2, 4]
+    cands, egos, row_start = _pools(rng, sizes)
+    states = simulate_scenes(cands, egos, row_start)
+    poses = np.array([[0, 0, 0], [10, 3.5, 0.1], [500, 40, 0.3], [20, 0, 0], [-5, 3.5, np.pi], [20, 0, 0]])
+    # (the last scene asks the fourth one's query again, with other rows)
+    references = [cands[0], None, cands[4], np.zeros((8, 3)), None, np.zeros((8, 3))]
+    for road in (two_lane_road(), None):
+        got = raw_progress_of_scenes(states, poses, references, row_start, map=road)
+        for k, (lo, hi) in enumerate(zip(row_start[:-1], row_start[1:])):
+            pdm._REFERENCE_MEMO_NO_MAP.clear()  # each scene's reference found anew
+            if road is not None:
+                road._cache.pop(pdm._REFERENCE_MEMO_KEY, None)
+            scene = states.rows(slice(lo, hi))
+            alone = raw_progress_of_states(
+                scene, egos[k], map=road, world_pose_se2=poses[k], reference_poses=references[k]
+            )
+            assert got[lo:hi].tobytes() == alone.tobytes()
+        assert (got > 0.0).any()
+
+
+def test_corners_of_some_states_equal_footprint_corners() -> None:
+    """SimulatedStates.corners of a mask, of index arrays and of all states: footprint_corners of theirs."""
+    from d3moe_logs.scoring.simulate import footprint_corners
+
+    rng = np.random.default_rng(9)
+    cands, egos, _ = _pools(rng, [6])
+    states = simulate(cands, egos[0])
+    mask = rng.random(states.x_m.shape) < 0.3
+    n_idx, t_idx = np.nonzero(~mask)
+    for at in (mask, (n_idx, t_idx)):
+        want = footprint_corners(states.x_m[at], states.y_m[at], states.heading_rad[at])
+        assert states.corners(at).tobytes() == want.tobytes()
+    want = footprint_corners(states.x_m, states.y_m, states.heading_rad)
+    assert states.corners().shape == (6, SIM_STEPS, 4, 2) and states.corners().tobytes() == want.tobytes()

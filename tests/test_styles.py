@@ -24,7 +24,7 @@ from d3moe_logs.scoring import (
     score_trajectories,
 )
 from d3moe_logs.scoring.constants import EGO_FRONT_LENGTH_M, EGO_HALF_WIDTH_M
-from d3moe_logs.scoring.paths import Polyline
+from d3moe_logs.scoring.paths import Polyline, project_on_polylines
 from d3moe_logs.scoring.pdm import ScoringScene, raw_progress, score_scenes
 from d3moe_logs.scoring.simulate import smoothstep
 from d3moe_logs.styles import build_style_pool, style_pools_for_sequence
@@ -396,7 +396,7 @@ def _wavy_line(
 
 
 def test_projection_on_many_lines_is_each_lines_own_project() -> None:
-    """_project_on_lines must give Polyline.project's arc length, offset and heading, bit for bit, for every
+    """project_on_polylines must give Polyline.project's arc length, offset and heading, bit for bit, for every
     line's points, in each of project's regimes: every segment (few points x segments), the segments near the
     points (all or none of them near: every segment), and every segment again for a point far from those."""
     rng = np.random.default_rng(5)
@@ -416,12 +416,12 @@ def test_projection_on_many_lines_is_each_lines_own_project() -> None:
         lines.append(line)
         groups.append(pick + rng.normal(0.0, scatter, pick.shape) + shift)
     start = np.cumsum([0] + [len(g) for g in groups])
-    s, lat, heading = styles._project_on_lines(np.concatenate(groups), lines, start)
+    s, lat, heading = project_on_polylines(np.concatenate(groups), lines, start)
     for line, g, a, b in zip(lines, groups, start[:-1], start[1:]):
         want = line.project(g) if len(g) else (np.zeros(0),) * 3
         for got, expected in zip((s[a:b], lat[a:b], heading[a:b]), want):
             np.testing.assert_array_equal(got, expected)
-    assert all(len(v) == 0 for v in styles._project_on_lines(np.zeros((0, 2)), lines[:1], np.zeros(2, int)))
+    assert all(len(v) == 0 for v in project_on_polylines(np.zeros((0, 2)), lines[:1], np.zeros(2, int)))
 
 
 def _path_alone(base_xy: np.ndarray, base_heading: np.ndarray, lane: Polyline | None) -> styles._Path:

@@ -30,7 +30,7 @@ from d3moe_logs.geometry import wrap_angle
 from d3moe_logs.maps import MapData
 from d3moe_logs.scoring.constants import EGO_CIRCUMRADIUS_M
 from d3moe_logs.scoring.paths import LaneIndex, Polyline, SegmentGrid, lane_index
-from d3moe_logs.scoring.simulate import SimulatedStates, footprint_corners
+from d3moe_logs.scoring.simulate import SimulatedStates
 
 _ALIGNED_RAD = np.pi / 2.0
 # cells of the map's lane grid: smaller than a lane's half width, so a footprint centre meets fewer segments
@@ -331,10 +331,8 @@ class EgoAreas:
         t_arr = np.broadcast_to(np.asarray(t_idx, dtype=np.int64), n_arr.shape)
         st = self._states
         pose = self._pose_of(n_arr)
-        corners = _to_world(
-            pose if pose.ndim == 1 else pose[:, None],
-            footprint_corners(st.x_m[n_arr, t_arr], st.y_m[n_arr, t_arr], st.heading_rad[n_arr, t_arr]),
-        )  # (P, 4, 2)
+        pose_of_corner = pose if pose.ndim == 1 else pose[:, None]
+        corners = _to_world(pose_of_corner, st.corners((n_arr, t_arr)))  # (P, 4, 2)
         p = len(n_arr)
         if p == 0:
             return np.zeros(0, dtype=bool)
@@ -397,9 +395,7 @@ def ego_areas_of_scenes(
         )
         if edge.any():
             pose_edge = pose_of_row if single else pose_of_row[np.nonzero(edge)[0]][:, None]
-            corners = _to_world(
-                pose_edge, footprint_corners(states.x_m[edge], states.y_m[edge], states.heading_rad[edge])
-            )
+            corners = _to_world(pose_edge, states.corners(edge))
             non_drivable[edge] = ~geom.drivable.contains(corners).all(axis=-1)
     if geom.intersections is not None:
         centre_inter = geom.intersections.contains(centres)

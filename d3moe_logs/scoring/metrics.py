@@ -6,6 +6,7 @@ and says where it differs.
 
 from __future__ import annotations
 
+import weakref
 from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import IntEnum
@@ -46,7 +47,7 @@ from d3moe_logs.scoring.constants import (
 )
 from d3moe_logs.scoring.forecast import AgentForecast, ForecastColumn
 from d3moe_logs.scoring.map_areas import EgoAreas
-from d3moe_logs.scoring.paths import _DENSE_PROJECT_ELEMENTS, _PROJECT_MARGIN_M, Polyline
+from d3moe_logs.scoring.paths import Polyline, PolylineSegments, arc_lengths_on_paths
 from d3moe_logs.scoring.savgol import savgol_matrix
 from d3moe_logs.scoring.simulate import SimulatedStates, blockwise_matmul
 
@@ -185,9 +186,19 @@ def boxes_overlap(
     disjoint exactly when the centre distance projected on one of the four edge normals exceeds the sum of the
     projected half-extents.
     """
+    return _boxes_overlap(
+        ax, ay, np.cos(ah), np.sin(ah), a_half_len, a_half_wid,
+        bx, by, np.cos(bh), np.sin(bh), b_half_len, b_half_wid,
+    )  # fmt: skip
+
+
+def _boxes_overlap(
+    ax: _Num, ay: _Num, ca: _Num, sa: _Num, a_half_len: _Num, a_half_wid: _Num,
+    bx: _Num, by: _Num, cb: _Num, sb: _Num, b_half_len: _Num, b_half_wid: _Num,
+) -> np.ndarray:  # fmt: skip
+    """:func:`boxes_overlap` from the cosines and sines of the headings (looked up where they are known: the
+    same bits as computing them again)."""
     dx, dy = np.subtract(bx, ax), np.subtract(by, ay)
-    ca, sa = np.cos(ah), np.sin(ah)
-    cb, sb = np.cos(bh), np.sin(bh)
     c = np.abs(ca * cb + sa * sb)  # |cos(bh - ah)|
     s = np.abs(sa * cb - ca * sb)  # |sin(bh - ah)|
     eps = 1e-9
@@ -199,9 +210,15 @@ def boxes_overlap(
 
 
 def _relative_cos(
-    rear_x: np.ndarray, rear_y: np.ndarray, heading: np.ndarray, px: np.ndarray, py: np.ndarray
+    rear_x: np.ndarray,
+    rear_y: np.ndarray,
+    cos_h: np.ndarray,
+    sin_h: np.ndarray,
+    px: np.ndarray,
+    py: np.ndarray,
 ) -> np.ndarray:
-    """cos of the angle between the ego heading and the rear-axle -> point vector; NaN when they coincide.
+    """cos of the angle between the ego heading (its cosine and sine given) and the rear-axle -> point vector;
+    NaN when they coincide.
 
     nuplan ``idm/utils.py::get_agent_relative_angle`` (arccos of this); NaN makes both "ahead" and "behind"
     false, as nuplan's division by a zero norm does.
@@ -209,7 +226,7 @@ def _relative_cos(
     dx, dy = px - rear_x, py - rear_y
     norm = np.hypot(dx, dy)
     with np.errstate(invalid="ignore", divide="ignore"):
-        cos = (np.cos(heading) * dx + np.sin(heading) * dy) / norm
+        cos = (cos_h * dx + sin_h * dy) / norm
     return np.where(norm > 1e-9, cos, np.nan)
 
 
@@ -250,7 +267,8 @@ class _PairFinder:
         self,
         cx: np.ndarray,
         cy: np.ndarray,
-        h: np.ndarray,
+        cos_h: np.ndarray,
+        sin_h: np.ndarray,
         t_agent: np.ndarray,
         active: np.ndarray,
         rows: np.ndarray,
@@ -258,22 +276,28 @@ class _PairFinder:
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Index arrays (candidates, agents, columns) of intersecting triples among the candidates ``rows``.
 
-        ``cx, cy, h`` (N, J): the candidates' footprint centres and headings, column j tested against the
-        agents at state ``t_agent[j]``; ``active`` (N, A) masks the pairs to consider, ``usable`` (N, J) the
-        (candidate, column) cells. ``rows`` are sorted. The triples come in no particular order.
+        ``cx, cy`` (N, J): the candidates' footprint centres, ``cos_h, sin_h`` (N, J) the cosines and sines of
+        their headings, column j tested against the agents at state ``t_agent[j]``; ``active`` (N, A) masks
+        the pairs to consider, ``usable`` (N, J) the (candidate, column) cells. ``rows`` are sorted. The
+        triples come in no particular order.
         """
         empty = np.zeros(0, dtype=np.int64)
         if len(rows) == 0 or len(t_agent) == 0:
             return empty, empty, empty
-        n_idx, a_idx, j_idx = self._near(cx, cy, t_agent, active, rows, usable)
-        t_idx = t_agent[j_idx]
-        boxes = self.boxes[a_idx, t_idx]
-        hit = boxes_overlap(
-            cx[n_idx, j_idx], cy[n_idx, j_idx], h[n_idx, j_idx], EGO_HALF_LENGTH_M, EGO_HALF_WIDTH_M,
-            boxes[:, ForecastColumn.X], boxes[:, ForecastColumn.Y], boxes[:, ForecastColumn.YAW],
-            self.half_len[a_idx, t_idx], self.half_wid[a_idx, t_idx],
+        n_idx, pair, a_pair, j_pair = self._near(cx, cy, t_agent, active, rows, usable)
+        # the agent's side of the test once per (agent, column) pair, each meeting several candidates
+        t_pair = t_agent[j_pair]
+        box = self.boxes[a_pair, t_pair]  # (P, 5)
+        bx, by, yaw = box[:, ForecastColumn.X], box[:, ForecastColumn.Y], box[:, ForecastColumn.YAW]
+        cell = n_idx * cx.shape[1] + j_pair[pair]  # (candidate, column), flat
+        hit = _boxes_overlap(
+            cx.reshape(-1)[cell], cy.reshape(-1)[cell], cos_h.reshape(-1)[cell], sin_h.reshape(-1)[cell],
+            EGO_HALF_LENGTH_M, EGO_HALF_WIDTH_M,
+            bx[pair], by[pair], np.cos(yaw)[pair], np.sin(yaw)[pair],
+            self.half_len[a_pair, t_pair][pair], self.half_wid[a_pair, t_pair][pair],
         )  # fmt: skip
-        return n_idx[hit], a_idx[hit], j_idx[hit]
+        pair = pair[hit]
+        return n_idx[hit], a_pair[pair], j_pair[pair]
 
     def _near(
         self,
@@ -283,9 +307,10 @@ class _PairFinder:
         active: np.ndarray,
         rows: np.ndarray,
         usable: np.ndarray | None,
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The broad phase for the candidates ``rows``, each against its own scene's agents: the triples whose
-        bounding circles meet."""
+        bounding circles meet, as their (K,) candidates and (K,) (agent, column) pairs (non-decreasing), and
+        the (P,) agent and (P,) column of each pair (every pair met by some triple)."""
         empty = np.zeros(0, dtype=np.int64)
         layout = self.layout
         # scene k's candidates: rows[row_cut[k]:row_cut[k + 1]]
@@ -318,7 +343,7 @@ class _PairFinder:
         )
         a_k, j_k = np.nonzero(alive)  # (K,) surviving (agent, column) pairs, agent as an index of ``agents``
         if len(a_k) == 0:
-            return empty, empty, empty
+            return empty, empty, empty, empty
         bx_k, by_k = bx[a_k, j_k], by[a_k, j_k]
         a_k = agents[a_k]
         reach2_k = self.reach2[a_k, t_agent[j_k]]
@@ -335,11 +360,28 @@ class _PairFinder:
         np.square(b2, out=b2)
         b1 += b2
         hit = np.flatnonzero(b1 <= np.repeat(reach2_k, count))
-        n_e, a_e, j_e = rows[r_e[hit]], np.repeat(a_k, count)[hit], j_e[hit]
-        keep = active.reshape(-1)[n_e * active.shape[1] + a_e]
+        p_e = np.repeat(np.arange(len(a_k)), count)[hit]
+        n_e = rows[r_e[hit]]
+        keep = active.reshape(-1)[n_e * active.shape[1] + a_k[p_e]]
         if usable is not None:
-            keep &= usable.reshape(-1)[n_e * n_cols + j_e]
-        return n_e[keep], a_e[keep], j_e[keep]
+            keep &= usable.reshape(-1)[n_e * n_cols + j_e[hit]]
+        n_e, p_e = n_e[keep], p_e[keep]
+        new = np.ones(len(p_e), dtype=bool)  # the pairs some triple meets, numbered anew
+        new[1:] = p_e[1:] != p_e[:-1]
+        used = p_e[new]
+        return n_e, np.cumsum(new) - 1, a_k[used], j_k[used]
+
+
+_FINDERS: weakref.WeakKeyDictionary[AgentForecast, _PairFinder] = weakref.WeakKeyDictionary()
+
+
+def _pair_finder(forecast: AgentForecast, layout: SceneLayout) -> _PairFinder:
+    """The :class:`_PairFinder` of the forecast's agents in this layout (NC and TTC share the last one
+    built)."""
+    finder = _FINDERS.get(forecast)
+    if finder is None or finder.layout is not layout:
+        finder = _FINDERS[forecast] = _PairFinder(forecast, layout)
+    return finder
 
 
 def _first_per_pair(n_idx: np.ndarray, a_idx: np.ndarray, j_idx: np.ndarray, n_agents: int) -> np.ndarray:
@@ -417,11 +459,11 @@ def no_at_fault_collision(
     layout = SceneLayout.one_scene(n, a) if layout is None else layout
     active = _pairs_to_consider(ignored, layout)  # False once a pair is ignored (initial, not-at-fault)
     static = forecast.is_static
-    speeds = forecast.speeds_mps
     pair_score = np.where(static, NC_SCORE_STATIC, NC_SCORE_AGENT)
-    finder = _PairFinder(forecast, layout)
+    finder = _pair_finder(forecast, layout)
     centres = states.centers()
-    cx, cy, h = centres[..., 0], centres[..., 1], states.heading_rad
+    cx, cy = centres[..., 0], centres[..., 1]
+    cos_h, sin_h = states.heading_cos, states.heading_sin
     n_t = states.x_m.shape[1]
     t0 = 0
     while t0 < n_t:
@@ -430,22 +472,24 @@ def no_at_fault_collision(
             break
         ts = np.arange(t0, min(n_t, t0 + _columns_per_chunk(rows, layout)))
         t0 = int(ts[-1]) + 1
-        n_idx, a_idx, j_idx = finder.pairs(cx[:, ts], cy[:, ts], h[:, ts], ts, active, rows)
+        n_idx, a_idx, j_idx = finder.pairs(cx[:, ts], cy[:, ts], cos_h[:, ts], sin_h[:, ts], ts, active, rows)
         if len(n_idx) == 0:
             continue
         first = _first_per_pair(n_idx, a_idx, j_idx, a)
         n_idx, a_idx, t = n_idx[first], a_idx[first], ts[j_idx[first]]
         boxes = forecast.boxes[a_idx, t]
-        rx, ry, hh = states.x_m[n_idx, t], states.y_m[n_idx, t], h[n_idx, t]
+        rx, ry, ch, sh = states.x_m[n_idx, t], states.y_m[n_idx, t], cos_h[n_idx, t], sin_h[n_idx, t]
         ego_stopped = states.speed_mps[n_idx, t] <= COLLISION_STOPPED_SPEED_MPS
-        track_stopped = static[a_idx] | (speeds[a_idx, t] <= COLLISION_STOPPED_SPEED_MPS)
-        rel = _relative_cos(rx, ry, hh, boxes[:, ForecastColumn.X], boxes[:, ForecastColumn.Y])
+        track_speed = np.hypot(*forecast.velocities_mps[a_idx, t].T)  # (its speeds_mps at those states)
+        track_stopped = static[a_idx] | (track_speed <= COLLISION_STOPPED_SPEED_MPS)
+        rel = _relative_cos(rx, ry, ch, sh, boxes[:, ForecastColumn.X], boxes[:, ForecastColumn.Y])
         behind = rel < _COS_BEHIND  # NaN compares false
-        front_x = rx + EGO_FRONT_LENGTH_M * np.cos(hh)
-        front_y = ry + EGO_FRONT_LENGTH_M * np.sin(hh)
-        front = boxes_overlap(  # the front bumper as a zero-length box
-            front_x, front_y, hh, 0.0, EGO_HALF_WIDTH_M,
-            boxes[:, ForecastColumn.X], boxes[:, ForecastColumn.Y], boxes[:, ForecastColumn.YAW],
+        front_x = rx + EGO_FRONT_LENGTH_M * ch
+        front_y = ry + EGO_FRONT_LENGTH_M * sh
+        yaw = boxes[:, ForecastColumn.YAW]
+        front = _boxes_overlap(  # the front bumper as a zero-length box
+            front_x, front_y, ch, sh, 0.0, EGO_HALF_WIDTH_M,
+            boxes[:, ForecastColumn.X], boxes[:, ForecastColumn.Y], np.cos(yaw), np.sin(yaw),
             boxes[:, ForecastColumn.LENGTH] / 2.0, boxes[:, ForecastColumn.WIDTH] / 2.0,
         )  # fmt: skip
         moving = ~ego_stopped & ~track_stopped
@@ -495,9 +539,8 @@ def time_to_collision(
     layout = SceneLayout.one_scene(n, a) if layout is None else layout
     active = _pairs_to_consider(ignored, layout)
     moving = states.speed_mps >= TTC_STOPPED_SPEED_MPS
-    finder = _PairFinder(forecast, layout)
-    heading = states.heading_rad
-    cos_h, sin_h = np.cos(heading), np.sin(heading)
+    finder = _pair_finder(forecast, layout)
+    cos_h, sin_h = states.heading_cos, states.heading_sin
     j0, n_cols = 0, len(t_of)
     while j0 < n_cols:
         rows = np.flatnonzero(ttc > 0.0)  # a candidate already at 0 is settled
@@ -509,7 +552,9 @@ def time_to_collision(
         push = states.speed_mps[:, t] * k * SIM_DT_S  # (N, J)
         cx = states.x_m[:, t] + (EGO_REAR_AXLE_TO_CENTER_M + push) * cos_h[:, t]
         cy = states.y_m[:, t] + (EGO_REAR_AXLE_TO_CENTER_M + push) * sin_h[:, t]
-        n_idx, a_idx, j_idx = finder.pairs(cx, cy, heading[:, t], t + k, active, rows, moving[:, t])
+        n_idx, a_idx, j_idx = finder.pairs(
+            cx, cy, cos_h[:, t], sin_h[:, t], t + k, active, rows, moving[:, t]
+        )
         if len(n_idx) == 0:
             continue
         first = _first_per_pair(n_idx, a_idx, j_idx, a)
@@ -517,7 +562,7 @@ def time_to_collision(
         tt = t[j_idx]
         boxes = forecast.boxes[a_idx, tt + k[j_idx]]
         rel = _relative_cos(
-            states.x_m[n_idx, tt], states.y_m[n_idx, tt], heading[n_idx, tt],
+            states.x_m[n_idx, tt], states.y_m[n_idx, tt], cos_h[n_idx, tt], sin_h[n_idx, tt],
             boxes[:, ForecastColumn.X], boxes[:, ForecastColumn.Y],
         )  # fmt: skip
         counts = rel > _COS_AHEAD
@@ -537,9 +582,6 @@ def time_to_collision(
 
 
 # -- progress, lane keeping, direction, drivable area --------------------------------------------------------
-_NEAREST_CHUNK_ELEMENTS = 1 << 18  # points x segments tested at once by _nearest_segments
-
-
 def progress_along(states: SimulatedStates, path: Polyline) -> np.ndarray:
     """(N,) raw progress in m: arc length of the final minus the initial footprint centre projected on
     ``path``, clipped at 0 (``_calculate_progress``)."""
@@ -557,94 +599,6 @@ def progress_of_scenes(centres: np.ndarray, paths: Sequence[Polyline], row_start
     ends = np.stack([centres[:, 0], centres[:, -1]], axis=1).reshape(-1, 2)  # (2N, 2): each row's first, last
     s = arc_lengths_on_paths(ends, paths, 2 * np.asarray(row_start)).reshape(-1, 2)
     return np.clip(s[:, 1] - s[:, 0], 0.0, None)
-
-
-def arc_lengths_on_paths(
-    points: np.ndarray, paths: Sequence[Polyline], point_start: np.ndarray
-) -> np.ndarray:
-    """(P,) the arc length of each of the (P, 2) points projected on its own polyline -- points
-    ``point_start[k]:point_start[k + 1]`` on ``paths[k]`` --, bit for bit :meth:`Polyline.project`'s, for all
-    polylines in one pass.
-
-    Each polyline's points are tested as ``project`` tests them (its thresholds): against every segment when
-    there are few points x segments, else against the segments near the points' bounding box first and, where
-    the nearest of those is farther than that margin, against every segment. The nearest segment is the first
-    one at the least distance, in the polyline's segment order. (A single polyline is its own ``project``.)
-    """
-    if len(points) == 0:
-        return np.zeros(0)
-    if len(paths) == 1:
-        return paths[0].project(points)[0]
-    n_paths = len(paths)
-    n_pts = np.diff(point_start)
-    n_seg = np.array([len(path.points) - 1 for path in paths], dtype=np.int64)
-    a = np.concatenate([path.points[:-1] for path in paths])  # (S, 2) every polyline's segments, in order
-    b = np.concatenate([path.points[1:] for path in paths])
-    d = b - a
-    len2 = np.einsum("sk,sk->s", d, d)  # (Polyline.project's own arithmetic, segment by segment)
-    start_m = np.concatenate([path.cumulative_m[:-1] for path in paths])  # arc length at each segment's start
-    path_of_seg = np.repeat(np.arange(n_paths), n_seg)
-    path_of_point = np.repeat(np.arange(n_paths), n_pts)
-    # the segments near each polyline's points: their bounding boxes meet the points' grown by the margin
-    lo = np.full((n_paths, 2), np.nan)
-    hi = np.full((n_paths, 2), np.nan)
-    with_points = n_pts > 0
-    if with_points.any():
-        firsts = point_start[:-1][with_points]
-        lo[with_points] = np.minimum.reduceat(points, firsts, axis=0) - _PROJECT_MARGIN_M
-        hi[with_points] = np.maximum.reduceat(points, firsts, axis=0) + _PROJECT_MARGIN_M
-    seg_lo = np.concatenate([path.segment_boxes[0] for path in paths])
-    seg_hi = np.concatenate([path.segment_boxes[1] for path in paths])
-    near = np.all((seg_hi >= np.repeat(lo, n_seg, axis=0)) & (seg_lo <= np.repeat(hi, n_seg, axis=0)), axis=1)
-    n_near = np.bincount(path_of_seg[near], minlength=n_paths)
-    every = (n_pts * n_seg <= _DENSE_PROJECT_ELEMENTS) | (n_near == 0) | (n_near == n_seg)  # (paths,)
-    segments = (path_of_seg, *np.ascontiguousarray(a.T), *np.ascontiguousarray(d.T), len2)
-    seg, u, dist2 = _nearest_segments(points, path_of_point, near | every[path_of_seg], segments)
-    again = np.flatnonzero(~every[path_of_point] & (np.sqrt(dist2) > _PROJECT_MARGIN_M))
-    if len(again):
-        everywhere = np.ones(len(a), dtype=bool)
-        seg[again], u[again], _ = _nearest_segments(points[again], path_of_point[again], everywhere, segments)
-    return start_m[seg] + u * np.sqrt(len2[seg])
-
-
-def _nearest_segments(
-    points: np.ndarray,
-    path_of_point: np.ndarray,
-    searched: np.ndarray,
-    segments: tuple[np.ndarray, ...],
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(segment index, clipped projection parameter u, squared distance) of each of the (P, 2) points'
-    nearest segment among the ``searched`` (S,) segments of its own path (each point has at least one): the
-    first at the least distance, as np.argmin picks it. ``segments``: each segment's path, start (x, y),
-    direction (x, y) and squared length."""
-    path_of_seg, ax, ay, dx, dy, len2 = segments
-    segs = np.flatnonzero(searched)  # grouped by path, in order
-    n_searched = np.bincount(path_of_seg[segs], minlength=int(path_of_seg[-1]) + 1)
-    # (paths, W): each path's searched segments, padded with copies of its last one (never the first nearest)
-    width = int(n_searched[path_of_point].max())
-    first = (np.cumsum(n_searched) - n_searched)[:, None]
-    pick = first + np.minimum(np.arange(width), n_searched[:, None] - 1)
-    table = segs[np.clip(pick, 0, len(segs) - 1)]  # (the rows of paths without points are never read)
-    seg_out, u_out, dist2_out = (
-        np.zeros(len(points), dtype=np.int64),
-        np.zeros(len(points)),
-        np.zeros(len(points)),
-    )
-    step = max(1, _NEAREST_CHUNK_ELEMENTS // width)
-    for lo in range(0, len(points), step):
-        chunk = slice(lo, lo + step)
-        p, row = points[chunk], path_of_point[chunk]
-        rel_x = p[:, :1] - ax[table][row]  # (P, W)
-        rel_y = p[:, 1:] - ay[table][row]
-        dx_w, dy_w = dx[table][row], dy[table][row]
-        u = np.minimum(np.maximum((rel_x * dx_w + rel_y * dy_w) / len2[table][row], 0.0), 1.0)
-        off_x = rel_x - u * dx_w
-        off_y = rel_y - u * dy_w
-        dist2 = off_x * off_x + off_y * off_y
-        best = np.argmin(dist2, axis=1)
-        at = np.arange(len(p))
-        seg_out[chunk], u_out[chunk], dist2_out[chunk] = table[row, best], u[at, best], dist2[at, best]
-    return seg_out, u_out, dist2_out
 
 
 def lane_keeping(states: SimulatedStates, centerline: Polyline, areas: EgoAreas) -> np.ndarray:
@@ -695,18 +649,12 @@ def lane_keeping_of_scenes(
     slot = np.cumsum(with_rows) - 1  # (S,) a scene's place among those with rows
     lo = np.minimum.reduceat(flat, row_start[:-1][with_rows] * n_t, axis=0)[slot[kept]]  # (K, 2)
     hi = np.maximum.reduceat(flat, row_start[:-1][with_rows] * n_t, axis=0)[slot[kept]]
-    n_seg = np.array([len(line.points) - 1 for line in lines])
-    line_of_seg = np.repeat(np.arange(len(lines)), n_seg)
-    seg_lo = np.concatenate([line.segment_boxes[0] for line in lines])
-    seg_hi = np.concatenate([line.segment_boxes[1] for line in lines])
-    near = np.all((seg_hi + r >= lo[line_of_seg]) & (seg_lo - r <= hi[line_of_seg]), axis=1)  # (S,)
+    segments = PolylineSegments(lines)
+    line_of_seg = segments.line_of
+    near = np.all((segments.hi + r >= lo[line_of_seg]) & (segments.lo - r <= hi[line_of_seg]), axis=1)  # (S,)
     close = np.zeros((n, n_t), dtype=bool)  # within the deviation of the centerline
     has_near = np.bincount(line_of_seg[near], minlength=len(lines)) > 0
     if has_near.any():
-        a = np.concatenate([line.points[:-1] for line in lines])
-        d = np.concatenate([line.points[1:] for line in lines]) - a
-        len2 = np.einsum("sk,sk->s", d, d)
-        segments = (line_of_seg, *np.ascontiguousarray(a.T), *np.ascontiguousarray(d.T), len2)
         wanted = ((line_of_row >= 0) & has_near[line_of_row])[:, None] & ~inside  # (N, T): to look up
         probe = np.zeros(n_t, dtype=bool)
         probe[:: max(1, _lane_keeping_need() // 2)] = True
@@ -714,8 +662,7 @@ def lane_keeping_of_scenes(
         def look_up(ask: np.ndarray) -> None:
             asked = np.flatnonzero(ask.reshape(-1))  # (row, state) flat
             if len(asked):
-                _, _, dist2 = _nearest_segments(flat[asked], line_of_row[asked // n_t], near, segments)
-                close.reshape(-1)[asked] = dist2 <= r * r
+                close.reshape(-1)[asked] = segments.within(flat[asked], line_of_row[asked // n_t], near, r)
 
         look_up(wanted & probe)
         unsure = _lane_keeping_of_exceed(~close, inside) == 0.0

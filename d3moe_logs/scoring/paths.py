@@ -37,6 +37,7 @@ _PROJECT_MARGIN_M = 10.0  # ... else it first searches the segments this close t
 _DENSE_GRID_CELLS = 1 << 20  # a SegmentGrid with at most this many cells keeps a cell table
 _DENSE_NEAR_ELEMENTS = 1 << 17  # project_near handles fewer points x segments than this in one dense pass
 _GRID_CHUNK_POINTS = 2048  # SegmentGrid.near handles this many points at a time
+_NEAREST_RUN = 8  # PolylineSegments takes a polyline's segments in runs of this many (each with a box)
 
 
 def segment_lengths(points: np.ndarray) -> np.ndarray:
@@ -586,6 +587,199 @@ class SegmentGrid:
         return p_idx[sel], line[sel], seg[sel]
 
 
+@dataclass(frozen=True, eq=False)
+class _Runs:
+    """The searched segments in runs -- run r is ``segs[start[r]:][:length[r]]``, consecutive segments of one
+    polyline -- and (P, C) points against the runs of their own polylines: ``pick`` the run (the last one
+    repeated past it), ``real`` False past it, ``box2`` the squared distance to the run's bounding box, no
+    farther than any of its segments but for rounding (inf past the last run)."""
+
+    segs: np.ndarray
+    start: np.ndarray
+    length: np.ndarray
+    pick: np.ndarray
+    real: np.ndarray
+    box2: np.ndarray
+
+    def segments_of(self, point_of: np.ndarray, runs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(point, segment) of every segment of each of the ``runs`` (K,) paired with ``point_of`` (K,), in
+        that order and the runs' segment order."""
+        n = self.length[runs]
+        point_e = np.repeat(point_of, n)
+        seg_e = self.segs[np.repeat(self.start[runs] - (np.cumsum(n) - n), n) + np.arange(len(point_e))]
+        return point_e, seg_e
+
+
+class PolylineSegments:
+    """The segments of several polylines, polyline after polyline (each polyline's own arrays, the arithmetic
+    of :meth:`Polyline.project`), to measure many points at once, each against its own polyline's segments.
+
+    A polyline's segments are taken in runs of a few consecutive ones, each bounded by a box. :meth:`nearest`
+    measures a point against the segments of the run whose box is nearest to it, then against those of the
+    other runs whose boxes lie no farther than the nearest segment found (with a margin no rounding reaches):
+    every segment at the least distance is among them, so the first of those is the one a search of all
+    gives. :meth:`within` measures only the runs whose boxes lie within its radius.
+    """
+
+    def __init__(self, lines: Sequence[Polyline]) -> None:
+        if not lines:
+            raise ValueError("PolylineSegments needs at least one polyline")
+        self.n_seg = np.array([len(line.points) - 1 for line in lines], dtype=np.int64)  # (L,)
+        self.line_of = np.repeat(np.arange(len(lines)), self.n_seg)  # (S,) the polyline of each segment
+        a = np.concatenate([line._segments[0] for line in lines])  # (S, 2) starts
+        d = np.concatenate([line._segments[1] for line in lines])  # (S, 2) directions
+        self.ax, self.ay = np.ascontiguousarray(a.T)
+        self.dx, self.dy = np.ascontiguousarray(d.T)
+        self.len2 = np.concatenate([line._segments[2] for line in lines])  # (S,) squared lengths
+        self.length = np.concatenate([line._segments[3] for line in lines])  # (S,) lengths
+        self.start_m = np.concatenate([line.cumulative_m[:-1] for line in lines])  # (S,) arc length there
+        self.lo = np.concatenate([line.segment_boxes[0] for line in lines])  # (S, 2) bounding boxes
+        self.hi = np.concatenate([line.segment_boxes[1] for line in lines])
+
+    def nearest(
+        self, points: np.ndarray, line_of_point: np.ndarray, searched: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(segment index, clipped projection parameter u, squared distance) of each of the (P, 2) points'
+        nearest segment among the ``searched`` (S,) segments of its own polyline ``line_of_point`` (P,) (each
+        point has at least one): the first at the least distance, as np.argmin picks it (a point that is not
+        finite is measured against every searched segment, as np.argmin sees them all)."""
+        runs = self._runs(points, line_of_point, searched)
+        # the nearest segment of the run with the nearest box: (P, G), padded with copies of the run's last
+        # segment (never the first at the least distance)
+        rows = np.arange(len(points))
+        near_run = runs.pick[rows, np.argmin(runs.box2, axis=1)]
+        step = np.minimum(np.arange(_NEAREST_RUN), runs.length[near_run][:, None] - 1)
+        seg_g = runs.segs[runs.start[near_run][:, None] + step]
+        u_g, dist2_g = self._measure(points[:, :1], points[:, 1:], seg_g)
+        best = np.argmin(dist2_g, axis=1)
+        seg, u, dist2 = seg_g[rows, best], u_g[rows, best], dist2_g[rows, best]
+        # the other runs that can hold a segment as near; a point that is not finite meets them all
+        bound = (dist2 + (1e-6 + 1e-9 * dist2))[:, None]
+        other = runs.real & ((runs.box2 <= bound) | ~np.isfinite(bound)) & (runs.pick != near_run[:, None])
+        p_k, c_k = np.nonzero(other)  # by point, then run: segments in order
+        if len(p_k):
+            point_e, seg_e = runs.segments_of(p_k, runs.pick[p_k, c_k])
+            u_e, dist2_e = self._measure(points[point_e, 0], points[point_e, 1], seg_e)
+            new = np.ones(len(point_e), dtype=bool)
+            new[1:] = point_e[1:] != point_e[:-1]
+            starts = np.flatnonzero(new)
+            first = _first_argmin(dist2_e, np.diff(np.append(starts, len(point_e))))
+            p = point_e[starts]
+            # the first at the least distance of both: the lesser distance (NaN least), else the earlier one
+            v_old = np.where(np.isnan(dist2[p]), -np.inf, dist2[p])
+            v_new = np.where(np.isnan(dist2_e[first]), -np.inf, dist2_e[first])
+            take = (v_new < v_old) | ((v_new == v_old) & (seg_e[first] < seg[p]))
+            p, first = p[take], first[take]
+            seg[p], u[p], dist2[p] = seg_e[first], u_e[first], dist2_e[first]
+        return seg, u, dist2
+
+    def within(
+        self, points: np.ndarray, line_of_point: np.ndarray, searched: np.ndarray, radius_m: float
+    ) -> np.ndarray:
+        """(P,) bool: whether the :meth:`nearest` squared distance of each of the (P, 2) points is at most
+        ``radius_m`` squared -- some searched segment of its polyline that near --, measuring only the runs
+        whose boxes lie that near."""
+        runs = self._runs(points, line_of_point, searched)
+        r2 = radius_m * radius_m
+        out = np.zeros(len(points), dtype=bool)
+        p_k, c_k = np.nonzero(runs.box2 <= r2 + (1e-6 + 1e-9 * r2))
+        if len(p_k):
+            point_e, seg_e = runs.segments_of(p_k, runs.pick[p_k, c_k])
+            _, dist2 = self._measure(points[point_e, 0], points[point_e, 1], seg_e)
+            out[point_e[dist2 <= r2]] = True
+        return out
+
+    def _runs(self, points: np.ndarray, line_of_point: np.ndarray, searched: np.ndarray) -> _Runs:
+        """The ``searched`` segments in runs of :data:`_NEAREST_RUN`, and the (P, 2) points against the boxes
+        of their polylines' runs."""
+        segs = np.flatnonzero(searched)  # grouped by polyline, in order
+        count = np.bincount(self.line_of[segs], minlength=len(self.n_seg))  # (L,) searched segments
+        n_runs = -(-count // _NEAREST_RUN)
+        first_run = np.cumsum(n_runs) - n_runs
+        line_of_run = np.repeat(np.arange(len(count)), n_runs)
+        k = np.arange(len(line_of_run)) - first_run[line_of_run]  # the run's place in its polyline
+        start = (np.cumsum(count) - count)[line_of_run] + k * _NEAREST_RUN
+        length = np.minimum(count[line_of_run] - k * _NEAREST_RUN, _NEAREST_RUN)
+        lo = np.minimum.reduceat(self.lo[segs], start, axis=0)  # (R, 2) each run's box
+        hi = np.maximum.reduceat(self.hi[segs], start, axis=0)
+        runs_of_point = n_runs[line_of_point]
+        width = int(runs_of_point.max())
+        real = np.arange(width) < runs_of_point[:, None]
+        pick = first_run[line_of_point][:, None] + np.minimum(np.arange(width), runs_of_point[:, None] - 1)
+        px, py = points[:, :1], points[:, 1:]
+        gap_x = np.maximum(np.maximum(lo[pick, 0] - px, px - hi[pick, 0]), 0.0)
+        gap_y = np.maximum(np.maximum(lo[pick, 1] - py, py - hi[pick, 1]), 0.0)
+        return _Runs(segs, start, length, pick, real, np.where(real, gap_x * gap_x + gap_y * gap_y, np.inf))
+
+    def _measure(self, px: np.ndarray, py: np.ndarray, seg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(clipped projection parameter u, squared distance) of points ``px, py`` against the segments
+        ``seg`` (broadcasting)."""
+        dx, dy = self.dx[seg], self.dy[seg]
+        rel_x = px - self.ax[seg]
+        rel_y = py - self.ay[seg]
+        u = np.minimum(np.maximum((rel_x * dx + rel_y * dy) / self.len2[seg], 0.0), 1.0)
+        off_x = rel_x - u * dx
+        off_y = rel_y - u * dy
+        return u, off_x * off_x + off_y * off_y
+
+
+def project_on_polylines(
+    points: np.ndarray, lines: Sequence[Polyline], point_start: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:meth:`Polyline.project` of each of the (P, 2) points on its own polyline -- points
+    ``point_start[k]:point_start[k + 1]`` on ``lines[k]`` --, bit for bit, for all polylines in one pass:
+    (arc length, signed lateral offset, heading of the segment projected onto), (P,) each.
+
+    Each polyline's points are searched as ``project`` searches them (its thresholds): against every segment
+    when there are few points x segments, else against the segments near the points' bounding box first and,
+    where the nearest of those is farther than that margin, against every segment. The nearest segment is the
+    first one at the least distance, in the polyline's segment order. (A single polyline is its own
+    ``project``.)
+    """
+    if len(points) == 0:
+        return np.zeros(0), np.zeros(0), np.zeros(0)
+    if len(lines) == 1:
+        return lines[0].project(points)
+    n_lines = len(lines)
+    n_pts = np.diff(point_start)
+    segments = PolylineSegments(lines)
+    n_seg = segments.n_seg
+    line_of_point = np.repeat(np.arange(n_lines), n_pts)
+    every = n_pts * n_seg <= _DENSE_PROJECT_ELEMENTS  # (lines,) searched in every segment
+    searched = every[segments.line_of]
+    if not every.all():
+        # the segments near each polyline's points: their bounding boxes meet the points' grown by the margin
+        lo = np.full((n_lines, 2), np.nan)
+        hi = np.full((n_lines, 2), np.nan)
+        with_points = n_pts > 0
+        firsts = point_start[:-1][with_points]
+        lo[with_points] = np.minimum.reduceat(points, firsts, axis=0) - _PROJECT_MARGIN_M
+        hi[with_points] = np.maximum.reduceat(points, firsts, axis=0) + _PROJECT_MARGIN_M
+        near = np.all(
+            (segments.hi >= np.repeat(lo, n_seg, axis=0)) & (segments.lo <= np.repeat(hi, n_seg, axis=0)), axis=1
+        )
+        n_near = np.bincount(segments.line_of[near], minlength=n_lines)
+        every |= (n_near == 0) | (n_near == n_seg)
+        searched = near | every[segments.line_of]
+    seg, u, dist2 = segments.nearest(points, line_of_point, searched)
+    again = np.flatnonzero(~every[line_of_point] & (np.sqrt(dist2) > _PROJECT_MARGIN_M))
+    if len(again):
+        everywhere = np.ones(len(segments.line_of), dtype=bool)
+        seg[again], u[again], dist2[again] = segments.nearest(points[again], line_of_point[again], everywhere)
+    dx, dy = segments.dx[seg], segments.dy[seg]
+    off_x = (points[:, 0] - segments.ax[seg]) - u * dx
+    off_y = (points[:, 1] - segments.ay[seg]) - u * dy
+    cross = dx * off_y - dy * off_x
+    s = segments.start_m[seg] + u * segments.length[seg]
+    return s, np.sign(cross) * np.sqrt(dist2), np.arctan2(dy, dx)
+
+
+def arc_lengths_on_paths(points: np.ndarray, paths: Sequence[Polyline], point_start: np.ndarray) -> np.ndarray:
+    """(P,) the arc length of each of the (P, 2) points projected on its own polyline: the first of
+    :func:`project_on_polylines`."""
+    return project_on_polylines(points, paths, point_start)[0]
+
+
 def straight_path() -> Polyline:
     """The ego's x axis, from behind the ego to far ahead: the reference when nothing better is known."""
     out = Polyline.from_points(np.array([[-PATH_BACK_EXTENSION_M, 0.0], [PATH_FORWARD_EXTENSION_M, 0.0]]))
@@ -605,13 +799,19 @@ def pose_path(poses: np.ndarray, *, point_offset_m: float = 0.0) -> Polyline | N
 
 def pose_line(poses: np.ndarray, *, point_offset_m: float = 0.0) -> Polyline | None:
     """:func:`pose_path` before its extensions; None where that is None (shorter than 0.5 m)."""
-    p = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
-    full = np.concatenate([np.zeros((1, 3)), p], axis=0)
+    return pose_lines([poses], point_offset_m=point_offset_m)[0]
+
+
+def pose_lines(trajectories: Sequence[np.ndarray], *, point_offset_m: float = 0.0) -> list[Polyline | None]:
+    """:func:`pose_line` of each (K, 3) trajectory of ``trajectories``, all in one pass."""
+    if not trajectories:
+        return []
+    each = [np.asarray(poses, dtype=np.float64).reshape(-1, 3) for poses in trajectories]
+    origin = np.zeros((1, 3))
+    full = np.concatenate([part for p in each for part in (origin, p)])  # each with the origin prepended
     pts = full[:, :2] + point_offset_m * np.stack([np.cos(full[:, 2]), np.sin(full[:, 2])], axis=-1)
-    line = Polyline.from_points(pts)
-    if line is None or line.length_m < 0.5:
-        return None
-    return line
+    lines = Polyline.from_runs(pts, np.array([len(p) + 1 for p in each], dtype=np.int64))
+    return [None if line is None or line.length_m < 0.5 else line for line in lines]
 
 
 # -- lanes ---------------------------------------------------------------------------------------------------

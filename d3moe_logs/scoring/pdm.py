@@ -4,7 +4,8 @@ PDMS = NC * DAC * (5 EP + 5 TTC + 2 C) / 12 (NAVSIM v1's PDM score, ``docs/metri
 v2) are computed and returned beside it but do not enter it. Without a map DAC, DDC and LK are absent -- NaN
 in the arrays, None in :meth:`ScoreResult.as_dicts`, never 1 -- and PDMS is NC * (5 EP + 5 TTC + 2 C) / 12,
 flagged by ``has_map=False``. :func:`score_scenes` scores several scenes of one map in one call (the same
-results, bit for bit, as one :func:`score_trajectories` call per scene).
+results, bit for bit, as one :func:`score_trajectories` call per scene), and :func:`raw_progress_of_scenes`
+measures their raw progress alone (e.g. of each scene's logged drive) likewise.
 
 Ego progress (EP), spelled out because it confuses NAVSIM users: the raw progress of a candidate is how far
 its footprint centre advances along a reference path (the lane centerline ahead of the ego when the map has
@@ -42,8 +43,8 @@ from d3moe_logs.scoring.forecast import AgentForecast, ScorerMode
 from d3moe_logs.scoring.map_areas import EgoAreas, ego_areas_of_scenes
 from d3moe_logs.scoring.paths import (
     Polyline,
-    lane_reference_path_in_ego_frame,
-    pose_line,
+    lane_reference_paths_in_ego_frame,
+    pose_lines,
     pose_path,
     straight_path,
 )
@@ -96,49 +97,64 @@ class ScoreResult:
         return {k: (None if math.isnan(v) else v) for k, v in zip(SCORE_KEYS, values)}
 
 
+_Reference = tuple[Polyline, Polyline | None, str]  # progress path, LK's lane centerline (or None), its name
+
 _REFERENCE_MEMO_KEY = "scoring.reference_path"
 _REFERENCE_MEMO_SIZE = 64  # the style pool asks twice per keyframe: the logged progress, then scoring
-_REFERENCE_MEMO_NO_MAP: dict[object, tuple[Polyline, Polyline | None, str]] = {}
+_REFERENCE_MEMO_NO_MAP: dict[object, _Reference] = {}
 
 
-def _reference_path(
-    map_data: MapData | None, world_pose: np.ndarray, reference_poses: np.ndarray | None
-) -> tuple[Polyline, Polyline | None, str]:
-    """Progress path, the lane centerline for LK (or None), the path's name (ego frame). The last few answers
-    are kept (in the map's cache; without a map, here)."""
-    ref = None if reference_poses is None else np.asarray(reference_poses, dtype=np.float64)
-    pose = np.asarray(world_pose, dtype=np.float64)
-    key = (pose.shape, pose.tobytes(), None if ref is None else (ref.shape, ref.tobytes()))
+def _reference_paths(
+    map_data: MapData | None, world_poses: np.ndarray, reference_poses: Sequence[np.ndarray | None]
+) -> list[_Reference]:
+    """Per scene -- its ego at ``world_poses[k]`` ((S, 3)) with ``reference_poses[k]`` --, the path progress
+    is measured along, the lane centerline for LK (or None) and the path's name, in the ego frame. The last
+    few answers are kept (in the map's cache; without a map, here); the others are found together."""
     memo = _REFERENCE_MEMO_NO_MAP if map_data is None else map_data._cache.setdefault(_REFERENCE_MEMO_KEY, {})
-    found = memo.get(key)
-    if found is None:
-        found = memo[key] = _find_reference_path(map_data, world_pose, reference_poses)
+    keys = []
+    for pose, ref in zip(np.asarray(world_poses, dtype=np.float64), reference_poses):
+        r = None if ref is None else np.asarray(ref, dtype=np.float64)
+        keys.append((pose.shape, pose.tobytes(), None if r is None else (r.shape, r.tobytes())))
+    found = {key: memo[key] for key in keys if key in memo}
+    todo = list({key: k for k, key in enumerate(keys) if key not in found}.values())  # each query once
+    if todo:
+        answers = _find_reference_paths(map_data, world_poses[todo], [reference_poses[k] for k in todo])
+        for k, answer in zip(todo, answers):
+            found[keys[k]] = memo[keys[k]] = answer
         while len(memo) > _REFERENCE_MEMO_SIZE:
             memo.pop(next(iter(memo)))
-    return found
+    return [found[key] for key in keys]
 
 
-def _find_reference_path(
-    map_data: MapData | None, world_pose: np.ndarray, reference_poses: np.ndarray | None
-) -> tuple[Polyline, Polyline | None, str]:
+def _find_reference_paths(
+    map_data: MapData | None, world_poses: np.ndarray, reference_poses: Sequence[np.ndarray | None]
+) -> list[_Reference]:
+    """:func:`_reference_paths`, not kept: the lane centerline ahead of the ego when the map has lanes, else
+    the path of the reference poses, else the ego's x axis."""
+    refs = [None if r is None else np.asarray(r, dtype=np.float64).reshape(-1, 3) for r in reference_poses]
+    lanes: list[Polyline | None] = [None] * len(refs)
     if map_data is not None and map_data.lanes:
-        ref_world = None
-        if reference_poses is not None:
-            p = np.asarray(reference_poses, dtype=np.float64).reshape(-1, 3)
-            if pose_line(p, point_offset_m=EGO_REAR_AXLE_TO_CENTER_M) is not None:  # as pose_path
-                ref_world = local_to_global_se2(world_pose, p)[:, :2]
-        lane_path = lane_reference_path_in_ego_frame(map_data, world_pose, reference_world_xy=ref_world)
-        if lane_path is not None:
-            return lane_path, lane_path, "lane"
-        log.debug("no lane under the ego; progress falls back to the reference poses")
-    ref_path = (
-        None
-        if reference_poses is None
-        else pose_path(reference_poses, point_offset_m=EGO_REAR_AXLE_TO_CENTER_M)
-    )
-    if ref_path is not None:
-        return ref_path, None, "reference_poses"
-    return straight_path(), None, "straight"
+        # the reference poses in the world guide the lane choice where they make a path (as pose_path would)
+        with_ref = [(k, r) for k, r in enumerate(refs) if r is not None]
+        lines = pose_lines([r for _, r in with_ref], point_offset_m=EGO_REAR_AXLE_TO_CENTER_M)
+        ref_world: list[np.ndarray | None] = [None] * len(refs)
+        for (k, r), line in zip(with_ref, lines):
+            if line is not None:
+                ref_world[k] = local_to_global_se2(world_poses[k], r)[:, :2]
+        lanes = lane_reference_paths_in_ego_frame(map_data, world_poses, ref_world)
+        if any(lane is None for lane in lanes):
+            log.debug("no lane under the ego; progress falls back to the reference poses")
+    out: list[_Reference] = []
+    for lane, ref in zip(lanes, refs):
+        if lane is not None:
+            out.append((lane, lane, "lane"))
+            continue
+        ref_path = None if ref is None else pose_path(ref, point_offset_m=EGO_REAR_AXLE_TO_CENTER_M)
+        if ref_path is not None:
+            out.append((ref_path, None, "reference_poses"))
+        else:
+            out.append((straight_path(), None, "straight"))
+    return out
 
 
 def score_trajectories(
@@ -292,7 +308,7 @@ def score_scenes(
             dac_all = metrics.drivable_area_compliance(areas)
         if areas.has_lanes:
             ddc_all = metrics.driving_direction_compliance(states, areas)
-    references = [_reference_path(map_used, p, sc.reference_poses) for p, sc in zip(world_poses, scenes)]
+    references = _reference_paths(map_used, np.stack(world_poses), [sc.reference_poses for sc in scenes])
     progress_all = metrics.progress_of_scenes(centres, [path for path, _, _ in references], starts)
     if areas is not None:
         ddc_all[~areas.scene_has_lanes[layout.scene_of_row]] = np.nan
@@ -371,6 +387,23 @@ def raw_progress_of_states(
     world_pose = (
         ego.world_pose_se2 if world_pose_se2 is None else np.asarray(world_pose_se2, dtype=np.float64)
     )
+    return raw_progress_of_scenes(
+        states, world_pose.reshape(1, 3), [reference_poses], np.array([0, len(states)]), map=map
+    )
+
+
+def raw_progress_of_scenes(
+    states: SimulatedStates,
+    world_poses_se2: np.ndarray,
+    reference_poses: Sequence[np.ndarray | None],
+    row_start: np.ndarray,
+    *,
+    map: MapData | None = None,  # (shadows the builtin: the converters' keyword)
+) -> np.ndarray:
+    """:func:`raw_progress_of_states` of the candidates of several scenes at once, bit for bit: scene k owns
+    the rows ``row_start[k]:row_start[k + 1]`` of ``states`` (simulated from its ego), its ego at
+    ``world_poses_se2[k]`` ((S, 3)) with the reference poses ``reference_poses[k]`` (or None)."""
     map_used = map if map is not None and not map.is_empty else None
-    path, _, _ = _reference_path(map_used, world_pose, reference_poses)
-    return metrics.progress_along(states, path)
+    poses = np.asarray(world_poses_se2, dtype=np.float64).reshape(-1, 3)
+    references = _reference_paths(map_used, poses, reference_poses)
+    return metrics.progress_of_scenes(states.centers(), [path for path, _, _ in references], row_start)

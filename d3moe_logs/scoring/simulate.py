@@ -30,6 +30,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, fields
 from enum import IntEnum
 from functools import cached_property, lru_cache
+from types import EllipsisType
 
 import numpy as np
 
@@ -150,6 +151,10 @@ class SimulatedStates:
     lat_jerk_mps3: np.ndarray
     yaw_rate_radps: np.ndarray
     yaw_accel_radps2: np.ndarray
+    # cos and sin of heading_rad, computed once: the footprint, the collision tests and the map areas need
+    # them at many states (a cosine looked up is the cosine computed again, bit for bit)
+    heading_cos: np.ndarray
+    heading_sin: np.ndarray
 
     def __len__(self) -> int:
         return int(self.x_m.shape[0])
@@ -162,35 +167,36 @@ class SimulatedStates:
     def time_s(self) -> np.ndarray:
         return np.arange(self.x_m.shape[1]) * SIM_DT_S
 
-    @cached_property
-    def _cos_sin(self) -> tuple[np.ndarray, np.ndarray]:
-        return np.cos(self.heading_rad), np.sin(self.heading_rad)
-
     def centers(self) -> np.ndarray:
         """(N, 41, 2) centre of the footprint."""
         return self._centers
 
     @cached_property
     def _centers(self) -> np.ndarray:
-        c, s = self._cos_sin
+        c, s = self.heading_cos, self.heading_sin
         return np.stack(
             [self.x_m + EGO_REAR_AXLE_TO_CENTER_M * c, self.y_m + EGO_REAR_AXLE_TO_CENTER_M * s], -1
         )
 
     def front_centers(self) -> np.ndarray:
         """(N, 41, 2) middle of the front bumper."""
-        c, s = self._cos_sin
+        c, s = self.heading_cos, self.heading_sin
         return np.stack([self.x_m + EGO_FRONT_LENGTH_M * c, self.y_m + EGO_FRONT_LENGTH_M * s], -1)
 
-    def corners(self) -> np.ndarray:
-        """(N, 41, 4, 2) footprint corners, columns per :class:`CornerIndex`."""
-        return footprint_corners(self.x_m, self.y_m, self.heading_rad)
+    def corners(self, at: np.ndarray | tuple[np.ndarray, np.ndarray] | EllipsisType = ...) -> np.ndarray:
+        """(..., 4, 2) footprint corners (columns per :class:`CornerIndex`) of the states ``at`` picks -- an
+        index of the (N, 41) arrays: a mask, (rows, states) index arrays, ...; default all, (N, 41, 4, 2)."""
+        return _corners(self.x_m[at], self.y_m[at], self.heading_cos[at], self.heading_sin[at])
 
 
 def footprint_corners(x_m: np.ndarray, y_m: np.ndarray, heading_rad: np.ndarray) -> np.ndarray:
     """(..., 4, 2) corners of the ego footprint for rear-axle poses of any shape (:class:`CornerIndex`
     order)."""
-    c, s = np.cos(heading_rad), np.sin(heading_rad)
+    return _corners(x_m, y_m, np.cos(heading_rad), np.sin(heading_rad))
+
+
+def _corners(x_m: np.ndarray, y_m: np.ndarray, c: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """:func:`footprint_corners` from the cosines and sines of the headings."""
     centre_x = x_m + EGO_REAR_AXLE_TO_CENTER_M * c
     centre_y = y_m + EGO_REAR_AXLE_TO_CENTER_M * s
     lon = np.array([EGO_HALF_LENGTH_M, -EGO_HALF_LENGTH_M, -EGO_HALF_LENGTH_M, EGO_HALF_LENGTH_M])
@@ -222,11 +228,12 @@ def blockwise_matmul(
     ``row_start[k]:row_start[k + 1]`` (None: one block).
 
     BLAS rounds a row's product differently depending on how many rows share the call, so rows of several
-    scenes stacked together are multiplied scene by scene: each gets the bits it gets when scored alone. Blocks
-    of the same size (and the stacked inputs) go into one stacked matmul, which is one such product per block.
-    ``rows`` (R,), with ``row_start``: ``x`` holds only these rows of the blocked matrix, and their products
-    are returned. The others are zeros in the products: a row's bits depend on where it sits in its block, not
-    on the other rows' values.
+    scenes stacked together are multiplied scene by scene: each gets the bits it gets when scored alone. Each
+    block's product (of all the stacked inputs at once) is written straight into its rows of the result: a
+    stacked matmul of the blocks of one size makes the same BLAS calls, but gathering those blocks and
+    scattering their products costs more than the calls. ``rows`` (R,), with ``row_start``: ``x`` holds only
+    these rows of the blocked matrix, and their products are returned. The others are zeros in the products: a
+    row's bits depend on where it sits in its block, not on the other rows' values.
     """
     if rows is not None:
         if row_start is None:
@@ -236,11 +243,12 @@ def blockwise_matmul(
         return blockwise_matmul(full, m, row_start)[..., rows, :]
     if row_start is None or len(row_start) <= 2:
         return x @ m
+    x = np.ascontiguousarray(x)  # (each block then a view BLAS takes as it is)
     out = np.empty((*x.shape[:-1], m.shape[1]))
-    sizes = np.diff(row_start)
-    for size in np.unique(sizes[sizes > 0]).tolist():
-        block_rows = row_start[:-1][sizes == size][:, None] + np.arange(size)  # (B, size): blocks this size
-        out[..., block_rows, :] = x[..., block_rows, :] @ m
+    bounds = np.asarray(row_start).tolist()
+    for lo, hi in zip(bounds[:-1], bounds[1:]):
+        if hi > lo:
+            np.matmul(x[..., lo:hi, :], m, out=out[..., lo:hi, :])
     return out
 
 
@@ -325,6 +333,8 @@ def simulate_scenes(
         lat_jerk_mps3=lat(px[3], py[3]),
         yaw_rate_radps=yaw_rate,
         yaw_accel_radps2=yaw_accel,
+        heading_cos=c,
+        heading_sin=s,
     )
 
 

@@ -58,14 +58,13 @@ from d3moe_logs.scoring import (
 )
 from d3moe_logs.scoring.constants import EGO_FRONT_LENGTH_M, EGO_HALF_WIDTH_M, SIM_DT_S
 from d3moe_logs.scoring.forecast import OracleFrames, causal_forecasts
-from d3moe_logs.scoring.metrics import progress_of_scenes
 from d3moe_logs.scoring.paths import (
     Polyline,
     lane_reference_paths_in_ego_frame,
     project_on_polylines,
     segment_lengths,
 )
-from d3moe_logs.scoring.pdm import ScoringScene, _reference_paths, score_scenes
+from d3moe_logs.scoring.pdm import ScoringScene, raw_progress_of_centres, score_scenes
 from d3moe_logs.scoring.simulate import SimulatedStates, simulate_scenes, smoothstep
 
 log = logging.getLogger(__name__)
@@ -467,9 +466,9 @@ class _Family:
         return not self.fallback and self.stage <= 1
 
     @property
-    def kind(self) -> tuple[Style, int, bool, int]:
-        """What :func:`_layout` reads of the family: style, stage, fallback and size."""
-        return self.style, self.stage, self.fallback, len(self)
+    def kind(self) -> tuple[Style, int, bool, bool, int]:
+        """What :func:`_layout` reads of the family: style, stage, fallback, first round and size."""
+        return self.style, self.stage, self.fallback, self.first_round, len(self)
 
 
 @dataclass(frozen=True, eq=False)
@@ -487,7 +486,7 @@ class _Layout:
 
 
 @lru_cache(maxsize=64)
-def _layout(kinds: tuple[tuple[Style, int, bool, int], ...]) -> _Layout:
+def _layout(kinds: tuple[tuple[Style, int, bool, bool, int], ...]) -> _Layout:
     """The :class:`_Layout` of families of these :attr:`_Family.kind` s (the pools of a log have only a few)."""
     sizes = np.array([1] + [size for *_, size in kinds], dtype=np.int64)
 
@@ -497,10 +496,9 @@ def _layout(kinds: tuple[tuple[Style, int, bool, int], ...]) -> _Layout:
         return out
 
     styles = [Style.NORMAL] + [style for style, *_ in kinds]
-    stages = [0] + [stage for _, stage, _, _ in kinds]
-    fallbacks = [False] + [fallback for _, _, fallback, _ in kinds]
-    # (as _Family.first_round)
-    first = per_row([not fb and st <= 1 for st, fb in zip(stages, fallbacks)], bool)
+    stages = [0] + [stage for _, stage, *_ in kinds]
+    fallbacks = [False] + [fallback for _, _, fallback, *_ in kinds]
+    first = per_row([True] + [first_round for *_, first_round, _ in kinds], bool)  # (the logged drive too)
     member = np.arange(int(sizes.sum())) - np.repeat(np.cumsum(sizes) - sizes, sizes)
     member.setflags(write=False)
     rows = np.flatnonzero(first)
@@ -1004,17 +1002,20 @@ class _Keyframe:
 
 
 def _measure_logged_progress(kfs: Sequence[_Keyframe]) -> None:
-    """The :attr:`_Keyframe.logged_progress_m` of the keyframes not measured yet, all in one call: each
-    along its own reference path (``pdm.raw_progress_of_states``' path, from the scorer's memo), as
-    ``metrics.progress_of_scenes`` measures many scenes."""
+    """The :attr:`_Keyframe.logged_progress_m` of the keyframes not measured yet, all in one
+    ``pdm.raw_progress_of_centres`` call (the keyframes of one call share a map)."""
     todo = [kf for kf in kfs if kf._logged_progress_m is None]
     if not todo:
         return
-    references = _reference_paths(todo[0].map, np.stack([kf.pose for kf in todo]), [kf.logged for kf in todo])
-    paths = [path for path, _, _ in references]
-    centres = np.stack([kf.scene.logged_centres for kf in todo])
-    for kf, progress in zip(todo, progress_of_scenes(centres, paths, np.arange(len(todo) + 1)).tolist()):
-        kf._logged_progress_m = progress
+    progress = raw_progress_of_centres(
+        np.stack([kf.scene.logged_centres for kf in todo]),
+        np.stack([kf.pose for kf in todo]),
+        [kf.logged for kf in todo],
+        np.arange(len(todo) + 1),
+        map=todo[0].map,
+    )
+    for kf, value in zip(todo, progress.tolist()):
+        kf._logged_progress_m = value
 
 
 def _choose_all(kfs: Sequence[_Keyframe]) -> list[StylePool]:

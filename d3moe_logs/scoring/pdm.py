@@ -403,7 +403,19 @@ def raw_progress_of_scenes(
     """:func:`raw_progress_of_states` of the candidates of several scenes at once, bit for bit: scene k owns
     the rows ``row_start[k]:row_start[k + 1]`` of ``states`` (simulated from its ego), its ego at
     ``world_poses_se2[k]`` ((S, 3)) with the reference poses ``reference_poses[k]`` (or None)."""
+    return raw_progress_of_centres(states.centers(), world_poses_se2, reference_poses, row_start, map=map)
+
+
+def raw_progress_of_centres(
+    centres: np.ndarray,
+    world_poses_se2: np.ndarray,
+    reference_poses: Sequence[np.ndarray | None],
+    row_start: np.ndarray,
+    *,
+    map: MapData | None = None,  # (shadows the builtin: the converters' keyword)
+) -> np.ndarray:
+    """:func:`raw_progress_of_scenes` from the states' (N, T, 2) footprint centres (``states.centers()``)."""
     map_used = map if map is not None and not map.is_empty else None
     poses = np.asarray(world_poses_se2, dtype=np.float64).reshape(-1, 3)
     references = _reference_paths(map_used, poses, reference_poses)
-    return metrics.progress_of_scenes(states.centers(), [path for path, _, _ in references], row_start)
+    return metrics.progress_of_scenes(centres, [path for path, _, _ in references], row_start)

@@ -965,31 +965,12 @@ def _project_groups(
     index: LaneIndex, groups: Sequence[np.ndarray], lanes: Sequence[int]
 ) -> tuple[np.ndarray, np.ndarray]:
     """(arc length, signed lateral offset) of the points of each (R_g, 2) group of ``groups`` on its lane of
-    ``lanes``, groups after groups: ``index.lines[lane].project(group)``'s. The groups it projects in its
-    dense pass are projected that way lane by lane, all the points bound for one lane at once (each point's
-    answer is its own); the others by it."""
-    counts = np.array([len(g) for g in groups], dtype=np.int64)
-    lane_of = np.asarray(lanes, dtype=np.int64)
-    pts = np.concatenate(groups) if len(groups) else np.zeros((0, 2))
-    dense = counts * index.segments[5][lane_of] <= _DENSE_PROJECT_ELEMENTS
-    if len(lane_of) and dense.all() and (lane_of == lane_of[0]).all():  # all onto one lane
-        line = index.lines[lanes[0]]
-        assert line is not None
-        s, lat, _ = line._project_dense(pts)
-        return s, lat
-    s, lat = np.empty(len(pts)), np.empty(len(pts))
-    lane_of_point = np.repeat(np.where(dense, lane_of, -1), counts)  # -1: its group is left to project
-    for lane in np.unique(lane_of[dense]).tolist():
-        line = index.lines[lane]
-        assert line is not None
-        at = np.flatnonzero(lane_of_point == lane)
-        s[at], lat[at], _ = line._project_dense(pts[at])
-    ends = np.cumsum(counts)
-    for g in np.flatnonzero(~dense).tolist():
-        line = index.lines[lanes[g]]
-        assert line is not None
-        lo, hi = int(ends[g] - counts[g]), int(ends[g])
-        s[lo:hi], lat[lo:hi], _ = line.project(pts[lo:hi])
+    ``lanes`` (each with a polyline), groups after groups: ``index.lines[lane].project(group)``'s
+    (:func:`project_on_polylines`)."""
+    lines = [line for j in lanes if (line := index.lines[j]) is not None]
+    assert len(lines) == len(groups)
+    start = np.concatenate([[0], np.cumsum([len(g) for g in groups])]).astype(np.int64)
+    s, lat, _ = project_on_polylines(np.concatenate(groups), lines, start)
     return s, lat
 
 

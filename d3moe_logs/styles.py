@@ -60,7 +60,9 @@ from d3moe_logs.scoring.constants import EGO_FRONT_LENGTH_M, EGO_HALF_WIDTH_M, S
 from d3moe_logs.scoring.forecast import OracleFrames, causal_forecasts
 from d3moe_logs.scoring.paths import (
     Polyline,
+    cumsum_of_runs,
     lane_reference_paths_in_ego_frame,
+    padded_runs,
     project_on_polylines,
     segment_lengths,
 )
@@ -183,25 +185,6 @@ def _first_of_runs(counts: np.ndarray) -> np.ndarray:
     return np.cumsum(counts) - counts
 
 
-def _padded_runs(values: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The runs of ``counts`` (K,) consecutive ``values`` (flat) as the rows of a (K, max count) table, each
-    padded with its last value; and the (K, max count) mask of the values (``table[mask]`` gives them back)."""
-    width = int(counts.max()) if len(counts) else 0
-    mask = np.arange(width) < counts[:, None]
-    last = values[np.maximum(np.cumsum(counts) - 1, 0)] if len(values) else np.zeros(len(counts))
-    table = np.repeat(last[:, None], width, axis=1)
-    table[mask] = values
-    return table, mask
-
-
-def _cumsum_runs(values: np.ndarray, counts: np.ndarray) -> np.ndarray:
-    """Each run's own ``np.cumsum`` of ``counts`` (K,) consecutive ``values`` (flat), bit for bit: summed along
-    a padded row each (a cumsum over the concatenation would carry the runs before into each run's sums)."""
-    table, mask = _padded_runs(values, counts)
-    out: np.ndarray = np.cumsum(table, axis=1)[mask]
-    return out
-
-
 def _unwrap(angles: np.ndarray) -> np.ndarray:
     """``np.unwrap(angles, axis=-1)`` of a float64 array, bit for bit; quick when no step reaches pi (no
     correction)."""
@@ -221,7 +204,7 @@ def _headings_of_runs(xy: np.ndarray, counts: np.ndarray) -> np.ndarray:
     d[1:-1] = (xy[2:] - xy[:-2]) / 2.0  # (central differences; the runs' ends are set next)
     d[first] = xy[first + 1] - xy[first]
     d[last] = xy[last] - xy[last - 1]
-    table, mask = _padded_runs(np.arctan2(d[:, 1], d[:, 0]), counts)
+    table, mask = padded_runs(np.arctan2(d[:, 1], d[:, 0]), counts)
     out: np.ndarray = _unwrap(table)[mask]  # (the padding after a run does not reach it)
     return out
 
@@ -317,7 +300,7 @@ def _build_paths(
     line_seg = segment_lengths(line_xy)  # (the steps from one line's end to the next one's start are dropped)
     inner = np.ones(len(line_seg), dtype=bool)
     inner[_first_of_runs(n_line)[1:] - 1] = False
-    ext_s = s_end[ext_row] + _cumsum_runs(line_seg[inner], n_ext)
+    ext_s = s_end[ext_row] + cumsum_of_runs(line_seg[inner], n_ext)
 
     # base and extension, row by row, without points closer than 1 mm to the one before
     order = np.argsort(np.concatenate([np.repeat(rows, n_base), ext_row]), kind="stable")

@@ -73,6 +73,25 @@ class SortedPoints:
         return self._orders[axis]
 
 
+def padded_runs(values: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The runs of ``counts`` (K,) consecutive ``values`` (flat) as the rows of a (K, max count) table, each
+    padded with its last value; and the (K, max count) mask of the values (``table[mask]`` gives them back)."""
+    width = int(counts.max()) if len(counts) else 0
+    mask = np.arange(width) < counts[:, None]
+    last = values[np.maximum(np.cumsum(counts) - 1, 0)] if len(values) else np.zeros(len(counts))
+    table = np.repeat(last[:, None], width, axis=1)
+    table[mask] = values
+    return table, mask
+
+
+def cumsum_of_runs(values: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """Each run's own ``np.cumsum`` of ``counts`` (K,) consecutive ``values`` (flat), bit for bit: summed along
+    a padded row each (a cumsum over the concatenation would carry the runs before into each run's sums)."""
+    table, mask = padded_runs(values, counts)
+    out: np.ndarray = np.cumsum(table, axis=1)[mask]
+    return out
+
+
 @dataclass(frozen=True, eq=False)
 class Polyline:
     """An open 2-D polyline with at least two distinct points."""
@@ -113,27 +132,20 @@ class Polyline:
         if len(n) <= 1:
             return [cls.from_points(pts)] if len(n) else []
         ends = np.cumsum(n)
-        seg = np.zeros(0)
-        regular = bool(n.min() >= 2 and np.isfinite(pts).all())
-        if regular:
-            seg = segment_lengths(pts)  # (N - 1,): each run's segments, and the K - 1 steps between runs
-            inner = np.ones(len(seg), dtype=bool)
-            inner[ends[:-1] - 1] = False
-            seg = seg[inner]
-            regular = bool((seg > _MIN_SEGMENT_M).all())
-        if not regular:
-            return [cls.from_points(pts[b - m : b]) for b, m in zip(ends.tolist(), n.tolist())]
-        # every run's arc lengths as from_points sums them: a row each, 0 then its segments, summed along the
-        # row (np.cumsum adds one element after the other, so each row's sums are its run's own cumsum)
-        rows = np.zeros((len(n), int(n.max())))
-        run = np.repeat(np.arange(len(n)), n - 1)
-        rows[run, np.arange(len(seg)) - np.repeat(ends - n - np.arange(len(n)), n - 1) + 1] = seg
-        cum = np.cumsum(rows, axis=1)
-        long = cum[np.arange(len(n)), n - 1] >= 1e-3
-        return [
-            cls(pts[b - m : b], cum[k, :m]) if ok else None
-            for k, (b, m, ok) in enumerate(zip(ends.tolist(), n.tolist(), long.tolist()))
-        ]
+        first = ends - n
+        if n.min() >= 2 and np.isfinite(pts).all():
+            # per point the length of the segment that ends there, 0 at each run's first point
+            step = np.concatenate([[0.0], segment_lengths(pts)])
+            step[first] = 0.0
+            inner = np.ones(len(step), dtype=bool)
+            inner[first] = False
+            if (step[inner] > _MIN_SEGMENT_M).all():
+                cum = cumsum_of_runs(step, n)  # (0, then each run's own np.cumsum of its segments)
+                return [
+                    cls(pts[a:b], cum[a:b]) if cum[b - 1] >= 1e-3 else None
+                    for a, b in zip(first.tolist(), ends.tolist())
+                ]
+        return [cls.from_points(pts[a:b]) for a, b in zip(first.tolist(), ends.tolist())]
 
     @property
     def length_m(self) -> float:

@@ -1098,7 +1098,8 @@ def _pick_successors(
 
 
 _LANE_PATH_MEMO_KEY = "scoring.lane_reference_path"
-_LANE_PATH_MEMO_SIZE = 64  # the style pool asks for a batch of keyframes (up to 32), then the scorer again for the same batch
+# the style pool asks for a batch of keyframes (up to 32), then the scorer again for the same batch
+_LANE_PATH_MEMO_SIZE = 64
 
 
 def _lane_path_memo(

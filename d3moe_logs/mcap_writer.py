@@ -12,7 +12,9 @@ data-section CRC; ``test_chunked_writer_writes_what_the_library_writes``), but
 - a full chunk is compressed, checksummed and written in a worker thread (zstd, lz4, CRC32 and the write
   system call release the GIL) while the next chunk fills; with ``threads`` > 1 several chunks are
   compressed at once, and written in order; at most ``max_pending`` of them wait, so memory stays at a few
-  chunks.
+  chunks;
+- optionally (``store_incompressible``, what ``LogWriter`` asks for), a chunk that compression would barely
+  shrink is written uncompressed: then the file is no longer the library's byte for byte.
 
 Message index records are packed the same way; every other record is serialised by the mcap library's own
 record classes.
@@ -52,20 +54,47 @@ _CHUNK_HEAD = struct.Struct("<QQQI")  # message start time, end time, uncompress
 COMPRESSIONS = ("zstd", "lz4", "")
 _SLACK = 256 * 1024  # beyond the chunk size, so a chunk's last message rarely needs the buffer grown
 _KEEP_BUFFER_BYTES = 64 * 1024 * 1024  # a buffer grown past this (one huge message) is not kept
+# store_incompressible: a chunk whose samples compress to more than STORED_RATIO of their size is written as it is
+PROBES = 4
+PROBE_BYTES = 64 * 1024
+STORED_RATIO = 0.95
+
+
+def _compressed(data: memoryview | bytes, compression: str, zstd_level: int) -> bytes | memoryview:
+    if compression == "zstd":
+        import zstandard
+
+        return zstandard.compress(data, zstd_level)
+    if compression == "lz4":
+        import lz4.frame  # type: ignore[import-not-found, unused-ignore]
+
+        return lz4.frame.compress(data)
+    return data  # written as it is, before its buffer is used again
 
 
 def _compress(data: memoryview, compression: str, zstd_level: int = 3) -> tuple[bytes | memoryview, int]:
     """(compressed bytes, CRC32 of the uncompressed bytes): the worker thread's job."""
-    crc = zlib.crc32(data)
-    if compression == "zstd":
-        import zstandard
+    return _compressed(data, compression, zstd_level), zlib.crc32(data)
 
-        return zstandard.compress(data, zstd_level), crc
-    if compression == "lz4":
-        import lz4.frame  # type: ignore[import-not-found, unused-ignore]
 
-        return lz4.frame.compress(data), crc
-    return data, crc  # written as it is, before its buffer is used again
+def worth_compressing(data: memoryview | bytes, compression: str, zstd_level: int = 3) -> bool:
+    """Whether ``compression`` is likely to save at least ``1 - STORED_RATIO`` of ``data`` (a chunk), judged from
+    ``PROBES`` samples of ``PROBE_BYTES`` spread over it, each compressed alone (a few per cent of compressing
+    it all). Camera JPEGs, the bulk of a driving log, are already entropy-coded: zstd level 1 saves 1-3 % of
+    them at ~600 MB/s on this project's 2-core machine, a core's work for nothing. (The idea is the "early
+    abort" that file-system compressors use; a sample compresses a little worse than the whole chunk would,
+    which only errs towards storing.) A chunk no larger than its samples is always compressed."""
+    n = len(data)
+    if not compression or n <= PROBES * PROBE_BYTES:
+        return bool(compression)
+    step = n // PROBES
+    view = memoryview(data)
+    sampled = packed = 0
+    for i in range(PROBES):
+        at = i * step + (step - PROBE_BYTES) // 2
+        packed += len(_compressed(view[at : at + PROBE_BYTES], compression, zstd_level))
+        sampled += PROBE_BYTES
+    return packed < STORED_RATIO * sampled
 
 
 @dataclass
@@ -95,7 +124,11 @@ class ChunkedWriter:
     The calls and their meaning are those of ``mcap.writer.Writer`` (ids are 1, 2, ... in registration order).
     ``finish`` does not close the stream. Call ``close`` (or ``finish``) to stop the worker thread.
     ``zstd_level``: 3 is the library's (python-zstandard's default). ``threads``: worker threads that compress
-    chunks (each then waits its turn to write); ``max_pending`` is at least as many.
+    chunks (each then waits its turn to write); ``max_pending`` is at least as many. ``store_incompressible``:
+    a chunk that :func:`worth_compressing` says would shrink by less than 5 % (or that compresses to more than
+    95 % of its size after all) is written uncompressed -- its Chunk record and index say so (``compression``
+    ""), as the MCAP specification lets every chunk choose -- so the file is then no longer the library's
+    byte for byte.
     """
 
     def __init__(
@@ -107,6 +140,7 @@ class ChunkedWriter:
         max_pending: int = 2,
         zstd_level: int = 3,
         threads: int = 1,
+        store_incompressible: bool = False,
     ) -> None:
         if compression not in COMPRESSIONS:
             raise ValueError(f"compression must be one of {COMPRESSIONS}, got {compression!r}")
@@ -116,6 +150,8 @@ class ChunkedWriter:
         self._pos = stream.tell() if stream.seekable() else 0
         self._chunk_size = chunk_size
         self._compression = compression
+        self._store_incompressible = store_incompressible
+        self.stored_chunks = 0  # chunks written uncompressed by store_incompressible
         self._max_pending = max(max_pending, threads)
         self._free: list[bytearray] = []  # buffers of written chunks, filled again (see _new_chunk)
         self._chunk = self._new_chunk()
@@ -336,12 +372,20 @@ class ChunkedWriter:
         none after it is written."""
         try:
             if not self._worker_failed:
-                compressed, crc = _compress(memoryview(chunk.buf)[: chunk.size], self._compression, self._zstd_level)
+                data = memoryview(chunk.buf)[: chunk.size]
+                kind = self._compression
+                if self._store_incompressible and not worth_compressing(data, kind, self._zstd_level):
+                    kind = ""
+                compressed, crc = _compress(data, kind, self._zstd_level)
+                if kind and self._store_incompressible and len(compressed) > STORED_RATIO * chunk.size:
+                    kind, compressed = "", data
             with self._turn:
                 while self._next_to_write != seq and not self._worker_failed:
                     self._turn.wait()
             if not self._worker_failed:
-                self._write_chunk(chunk, compressed, crc)
+                self._write_chunk(chunk, kind, compressed, crc)
+                if kind != self._compression:
+                    self.stored_chunks += 1
                 del compressed  # (for no compression, a view of the buffer)
         except BaseException:
             self._worker_failed = True
@@ -360,9 +404,9 @@ class ChunkedWriter:
             if len(p.chunk.buf) <= _KEEP_BUFFER_BYTES:
                 self._free.append(p.chunk.buf)
 
-    def _write_chunk(self, chunk: _Chunk, compressed: bytes | memoryview, crc: int) -> None:
+    def _write_chunk(self, chunk: _Chunk, compression: str, compressed: bytes | memoryview, crc: int) -> None:
         start = self._pos
-        kind = self._compression.encode()
+        kind = compression.encode()
         body = _CHUNK_HEAD.size + 4 + len(kind) + 8 + len(compressed)
         self._out(
             struct.pack("<BQ", Opcode.CHUNK, body)
@@ -394,7 +438,7 @@ class ChunkedWriter:
                 chunk_length=chunk_length,
                 message_index_offsets=offsets,
                 message_index_length=len(data),
-                compression=self._compression,
+                compression=compression,
                 compressed_size=len(compressed),
                 uncompressed_size=chunk.size,
             )

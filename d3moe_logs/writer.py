@@ -5,7 +5,8 @@ block ends without an exception (a crash or Ctrl-C leaves nothing under the targ
 (e.g. ``io.BytesIO`` in tests) is written directly. The file is not fsynced (neither the mcap CLI nor rosbag
 does): the rename protects against the process failing, not against a power cut right after it. The MCAP records are written by
 :class:`d3moe_logs.mcap_writer.ChunkedWriter`: the mcap library's file, byte for byte, with chunk compression
-in a worker thread beside the caller.
+in a worker thread beside the caller -- except that a chunk compression would shrink by less than 5 % (camera
+JPEGs, mostly) is stored uncompressed, which MCAP lets each chunk choose (``store_incompressible``).
 """
 
 from __future__ import annotations
@@ -160,6 +161,7 @@ class LogWriter(MessageSink):
             compression=self._compression,
             zstd_level=ZSTD_LEVEL,
             threads=COMPRESS_THREADS if self._compression else 1,
+            store_incompressible=True,
         )
         self._writer.start(profile=self._profile, library="d3moe-logs")
         if self._metadata is not None:

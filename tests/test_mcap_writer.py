@@ -7,10 +7,11 @@ import random
 from typing import Any
 
 import pytest
+import zstandard
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
-from d3moe_logs.mcap_writer import ChunkedWriter
+from d3moe_logs.mcap_writer import ChunkedWriter, worth_compressing
 
 
 def _calls(seed: int) -> list[tuple[Any, ...]]:
@@ -128,3 +129,54 @@ def test_a_failure_in_the_worker_reaches_the_caller(monkeypatch: pytest.MonkeyPa
     assert out.tell() == head
     with pytest.raises(ValueError, match="compression"):
         ChunkedWriter(io.BytesIO(), compression="gzip")
+
+
+def test_worth_compressing_tells_entropy_coded_bytes_from_compressible_ones() -> None:
+    rnd = random.Random(3)
+    noise = rnd.randbytes(1 << 20)  # like JPEG: nothing left to squeeze
+    text = b"".join(b'{"x": %d, "y": %d}' % (rnd.randrange(100), rnd.randrange(100)) for _ in range(60000))
+    for compression in ("zstd", "lz4"):
+        assert not worth_compressing(noise, compression, 1)
+        assert worth_compressing(text, compression, 1)
+        assert worth_compressing(noise[:1000], compression, 1)  # too small to sample: just compressed
+    assert not worth_compressing(text, "", 1)  # no compression asked for
+    # a quarter of text among noise still saves well over 5 %: compressed
+    mixed = noise[: 3 << 18] + text[: 1 << 18]
+    assert worth_compressing(mixed, "zstd", 1)
+    assert len(zstandard.compress(mixed, 1)) < 0.9 * len(mixed)
+
+
+@pytest.mark.parametrize("compression", ["zstd", "lz4"])
+def test_store_incompressible_stores_noise_chunks_and_reads_back(compression: str) -> None:
+    """Chunks of random bytes are stored (compression "" in the record and the index), chunks of text are
+    compressed, and every message reads back, CRC-checked, in one file that holds both."""
+    rnd = random.Random(11)
+    out = io.BytesIO()
+    w = ChunkedWriter(out, chunk_size=1 << 20, compression=compression, threads=2, store_incompressible=True)
+    w.start(profile="p", library="test")
+    cid = w.register_channel("/t", "raw", w.register_schema("s", "x", b""))
+    want = []
+    for t in range(48):
+        if (t // 8) % 2 == 0:  # 8 messages of 256 KiB fill a chunk: alternate noise and text chunks
+            data = rnd.randbytes(1 << 18)
+        else:
+            data = b"".join(b"%08d," % rnd.randrange(1000) for _ in range((1 << 18) // 9))
+        w.add_message(cid, t, data, t)
+        want.append(data)
+    w.finish()
+    reader = make_reader(io.BytesIO(out.getvalue()), validate_crcs=True)
+    assert [m.data for _, _, m in reader.iter_messages(log_time_order=True)] == want
+    summary = reader.get_summary()
+    assert summary is not None
+    kinds = [c.compression for c in summary.chunk_indexes]
+    assert set(kinds) == {"", compression} and kinds.count("") == w.stored_chunks >= 2
+    for c in summary.chunk_indexes:
+        if c.compression == "":
+            assert c.compressed_size == c.uncompressed_size
+        else:
+            assert c.compressed_size < 0.95 * c.uncompressed_size
+    # without the option, the same calls give the library's bytes (every chunk compressed)
+    plain = _with_ours([("schema", "s", "x", b""), ("channel", "/t", "raw", 1, {})] + [
+        ("message", 1, t, d, t, 0) for t, d in enumerate(want)
+    ], 1 << 20, compression, max_pending=2)
+    assert {c.compression for c in make_reader(io.BytesIO(plain)).get_summary().chunk_indexes} == {compression}  # type: ignore[union-attr]

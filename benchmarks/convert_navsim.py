@@ -8,7 +8,12 @@ fresh process, alternately, ``--repeat`` times (best time of each kept):
 - ``ours + style pool``: the same with ``style_pool=True`` (the paper's offline style augmentation), the pools
   computed by one worker process per CPU (at most 8) while the log is written, as ``d3moe-logs convert`` does;
 - ``plain mcap copy``: the same JPEG files read from disk and written with ``mcap.writer.Writer`` -- one
-  channel per camera, 4 MiB zstd chunks like ours (at the library's level 3; ours are level 1), nothing else.
+  channel per camera, 4 MiB zstd chunks like ours (at the library's level 3; ours are level 1, and ours are
+  stored uncompressed where zstd would save less than 5 %), nothing else.
+
+The synthetic images are clean renders by default: small JPEGs (~85-105 KB) that zstd still halves. Real
+nuPlan camera JPEGs are ~125-285 KB and barely compress; ``--image-noise 2.5`` adds sensor noise that makes
+the synthetic ones like them (~220 KB, ~2 % to zstd). The header line says which.
 
 Times are taken inside each process around the conversion (interpreter start-up left out); MB/s are of
 image bytes. The peak RSS is the process's ``VmHWM`` (high-water mark of resident memory). Prints one table
@@ -17,6 +22,7 @@ with the figures and their targets.
     python benchmarks/convert_navsim.py                    # 200 frames (~140 MB of JPEGs), under 3 minutes
     python benchmarks/convert_navsim.py --frames 1000      # the full target (~700 MB; synthesis ~4 min once)
     python benchmarks/convert_navsim.py --frames 40 --image-size 640x360 --repeat 1   # quick
+    python benchmarks/convert_navsim.py --image-noise 2.5   # JPEGs of real nuPlan size (~350 MB)
 
 The synthetic world is cached under ``--cache`` (default ``$TMPDIR/d3moe_bench_navsim``), keyed by its
 options; outputs go to a temporary folder that is removed afterwards.
@@ -40,19 +46,19 @@ CHUNK_SIZE = 4 * 1024 * 1024  # d3moe_logs.writer.LogWriter's default
 MODES = ("ours", "ours + style pool", "plain mcap copy")
 
 
-def make_world(cache: Path, *, frames: int, size: tuple[int, int]) -> Path:
+def make_world(cache: Path, *, frames: int, size: tuple[int, int], noise: float) -> Path:
     """The synthetic NAVSIM world (one log, 8 cameras), generated once per option set."""
     from d3moe_logs.contract import CAMERAS
     from d3moe_logs.synth import SynthConfig, write_navsim_world
 
-    root = cache / f"navsim_{frames}f_{size[0]}x{size[1]}"
+    root = cache / (f"navsim_{frames}f_{size[0]}x{size[1]}" + (f"_noise{noise:g}" if noise else ""))
     done = root / ".complete"
     if done.exists():
         return root
     shutil.rmtree(root, ignore_errors=True)
     print(f"writing the synthetic log to {root} (once) ...", flush=True)
     t0 = time.perf_counter()
-    config = SynthConfig(logs=1, frames=frames, split=SPLIT, cameras=tuple(CAMERAS), image_size=size)
+    config = SynthConfig(logs=1, frames=frames, split=SPLIT, cameras=tuple(CAMERAS), image_size=size, image_noise=noise)
     write_navsim_world(root, config)
     done.write_text("")
     print(f"  {time.perf_counter() - t0:.0f} s", flush=True)
@@ -104,6 +110,20 @@ def plain_copy(root: Path, out: Path) -> int:
     return image_bytes
 
 
+def jpeg_savings(root: Path, sample: int = 64) -> float:
+    """How much zstd level 1 shrinks the log's JPEGs (a sample of them): real camera JPEGs, ~2 %."""
+    import zstandard
+
+    every = sorted((root / "sensor_blobs").rglob("*.jpg"))
+    files = every[:: max(1, len(every) // sample)]
+    raw = packed = 0
+    for f in files:
+        data = f.read_bytes()
+        raw += len(data)
+        packed += len(zstandard.compress(data, 1))
+    return 1.0 - packed / max(raw, 1)
+
+
 def child(mode: str, root: Path, out: Path) -> None:
     """One conversion in this (fresh) process; prints a JSON line with its time, bytes and peak RSS."""
     from d3moe_converters.navsim import convert_log
@@ -150,6 +170,12 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=200)
     ap.add_argument("--image-size", default="1920x1080", help="WIDTHxHEIGHT")
     ap.add_argument("--repeat", type=int, default=2)
+    ap.add_argument(
+        "--image-noise",
+        type=float,
+        default=0.0,
+        help="sensor noise of the synthetic images (grey levels); 2.5: JPEGs the size of real nuPlan ones",
+    )
     ap.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "d3moe_bench_navsim")
     ap.add_argument("--child", choices=MODES, help=argparse.SUPPRESS)
     ap.add_argument("--root", type=Path, help=argparse.SUPPRESS)
@@ -159,7 +185,7 @@ def main() -> None:
         child(args.child, args.root, args.out)
         return
     width, height = (int(v) for v in args.image_size.lower().split("x"))
-    root = make_world(args.cache, frames=args.frames, size=(width, height))
+    root = make_world(args.cache, frames=args.frames, size=(width, height), noise=args.image_noise)
     work = Path(tempfile.mkdtemp(prefix="bench_navsim_"))
     best: dict[str, dict[str, float]] = {}
     peak = 0.0
@@ -185,8 +211,9 @@ def main() -> None:
     ours_cpu_ms = best["ours"]["cpu_seconds"] / args.frames * 1e3
     ours_ms = best["ours"]["seconds"] / args.frames * 1e3
     print(
-        f"\n{args.frames} frames x 8 cameras at {width}x{height}: {mb:.0f} MB of JPEGs, {pools} style pools; "
-        f"best of {args.repeat}, each run a fresh process"
+        f"\n{args.frames} frames x 8 cameras at {width}x{height}, image noise {args.image_noise:g}: {mb:.0f} MB of "
+        f"JPEGs ({mb / (8 * args.frames) * 1e3:.0f} KB each, zstd -1 shrinks them by {jpeg_savings(root):.0%}), "
+        f"{pools} style pools; best of {args.repeat}, each run a fresh process"
     )
     rows = [
         ("ours, MB/s of images", f"{rate['ours']:.1f}", "", None),

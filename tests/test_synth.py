@@ -105,6 +105,9 @@ def test_config_is_checked() -> None:
         SynthConfig(split="../evil")
     with pytest.raises(ConfigError):
         SynthConfig(jpeg_quality=0)
+    for noise in (-1.0, 33.0, True, "2"):
+        with pytest.raises(ConfigError, match="image_noise"):
+            SynthConfig(image_noise=noise)  # type: ignore[arg-type]
     with pytest.raises(TypeError):
         SynthConfig(2)  # type: ignore[misc]  # keyword-only
     assert SynthConfig(cameras=("CAM_B0", "CAM_F0")).cameras == ("CAM_F0", "CAM_B0")  # NAVSIM's order
@@ -406,3 +409,29 @@ def test_behaviour_is_varied(long_logs: list[SynthLog]) -> None:
     assert len(lateral) >= 4 and "straight" in lateral
     commands = {int(c) for log in long_logs for c in log.ego.command.argmax(axis=1)}
     assert DrivingCommand.STRAIGHT in commands and len(commands) >= 2
+
+
+def test_image_noise_makes_real_sized_incompressible_jpegs(tmp_path: Path) -> None:
+    """Sensor noise: the same scene (the world and clean renders are untouched), larger JPEGs that zstd can no
+    longer shrink by much, the same bytes on every run; clean renders still shrink."""
+    import zstandard
+
+    def first_image(root: Path, noise: float) -> bytes:
+        cfg = SynthConfig(logs=1, frames=2, cameras=("CAM_F0", "CAM_L0"), image_size=(640, 360), image_noise=noise)
+        rep = write_navsim_world(root, cfg)
+        pkl = root / "navsim_logs" / "synth" / f"{rep.log_names[0]}.pkl"
+        frame = _load_frames(pkl)[1]
+        return (root / "sensor_blobs" / "synth" / frame["cams"]["CAM_L0"]["data_path"]).read_bytes()
+
+    clean = first_image(tmp_path / "clean", 0.0)
+    noisy = first_image(tmp_path / "noisy", 2.5)
+    assert noisy == first_image(tmp_path / "again", 2.5)
+    assert len(noisy) > 1.5 * len(clean)
+    assert len(zstandard.compress(clean, 1)) < 0.9 * len(clean)  # (at 1920x1080 about half)
+    assert len(zstandard.compress(noisy, 1)) > 0.95 * len(noisy)
+    a = cv2.imdecode(np.frombuffer(clean, np.uint8), cv2.IMREAD_COLOR).astype(np.float64)
+    b = cv2.imdecode(np.frombuffer(noisy, np.uint8), cv2.IMREAD_COLOR).astype(np.float64)
+    assert 1.0 < np.abs(a - b).mean() < 4.0  # the same picture, a little grain
+    # the pickles (poses, boxes, tokens) do not depend on the noise
+    pk = sorted((tmp_path / "clean" / "navsim_logs").rglob("*.pkl"))[0].relative_to(tmp_path / "clean")
+    assert (tmp_path / "clean" / pk).read_bytes() == (tmp_path / "noisy" / pk).read_bytes()

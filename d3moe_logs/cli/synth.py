@@ -31,7 +31,16 @@ def synth() -> None:
 @click.option("--split", default="synth", show_default=True)
 @click.option("--cameras", default="CAM_F0", show_default=True, help="'all' or a comma list.")
 @click.option("--image-size", default="1920x1080", show_default=True, help="WIDTHxHEIGHT of every camera.")
-def synth_navsim(root: str, logs: int, frames: int, seed: int, split: str, cameras: str, image_size: str) -> None:
+@click.option(
+    "--image-noise",
+    default=0.0,
+    show_default=True,
+    type=click.FloatRange(0.0, 32.0),
+    help="Sensor noise (grey levels) on every pixel; 2.5 makes JPEGs the size of real nuPlan ones.",
+)
+def synth_navsim(
+    root: str, logs: int, frames: int, seed: int, split: str, cameras: str, image_size: str, image_noise: float
+) -> None:
     """A procedural world written exactly as NAVSIM/OpenScene logs (pickles, JPEGs) plus GeoJSON maps.
 
     \b
@@ -42,7 +51,7 @@ def synth_navsim(root: str, logs: int, frames: int, seed: int, split: str, camer
     from d3moe_logs.synth import SynthConfig, write_navsim_world
 
     cams = parse_cameras(cameras) or CAMERAS
-    cfg = SynthConfig(logs=logs, frames=frames, seed=seed, split=split, cameras=cams, image_size=parse_size(image_size))
+    cfg = SynthConfig(logs=logs, frames=frames, seed=seed, split=split, cameras=cams, image_size=parse_size(image_size), image_noise=image_noise)
     bar = progress(logs * frames, "synth", "frame")
     try:
         rep = write_navsim_world(root, cfg, progress=bar.update)

@@ -27,6 +27,12 @@ class SynthConfig:
       empty); all eight calibrations are in every frame dict either way.
     - ``image_size``: ``(width, height)`` in pixels (16..8192 each); intrinsics scale with it.
     - ``jpeg_quality``: 1..100.
+    - ``image_noise``: the standard deviation, in grey levels (0..32), of Gaussian sensor noise added to every
+      pixel before encoding (0: none, the default: the planner and its built-in checkpoint see clean
+      renders). Clean renders make small JPEGs (~85-105 KB at 1920x1080, quality 90) that zstd still halves;
+      real nuPlan camera JPEGs are ~125-285 KB and entropy-coded through (sizes of the nuplan-v1.1 mini
+      ``sensor_blobs`` files in the public runfuture/nuplan-mini-sample dataset). 2.5 gives ~220 KB that zstd
+      shrinks by ~2 %: for measuring conversions on realistic bytes (``benchmarks/convert_navsim.py``).
     """
 
     logs: int = 2
@@ -36,6 +42,7 @@ class SynthConfig:
     cameras: tuple[str, ...] = ("CAM_F0",)
     image_size: tuple[int, int] = (1920, 1080)
     jpeg_quality: int = 90
+    image_noise: float = 0.0
 
     def __post_init__(self) -> None:
         def _int(name: str, lo: int, hi: int) -> None:
@@ -47,6 +54,10 @@ class SynthConfig:
         _int("frames", 1, MAX_FRAMES)
         _int("seed", 0, 2**63 - 1)
         _int("jpeg_quality", 1, 100)
+        noise = self.image_noise
+        if isinstance(noise, bool) or not isinstance(noise, (int, float)) or not 0.0 <= noise <= 32.0:
+            raise ConfigError(f"synth: image_noise must be a number in [0, 32] grey levels, got {noise!r}")
+        object.__setattr__(self, "image_noise", float(noise))
         if not isinstance(self.split, str) or not _SPLIT_RE.match(self.split):
             raise ConfigError(
                 f"synth: split must be a plain folder name (letters, digits, '_', '-', '.'), got {self.split!r}"

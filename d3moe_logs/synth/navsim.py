@@ -158,6 +158,15 @@ def encode_jpeg(image_bgr: np.ndarray, quality: int) -> bytes:
     return buf.tobytes()
 
 
+def with_sensor_noise(image_bgr: np.ndarray, sigma: float, rng: np.random.Generator) -> np.ndarray:
+    """``image_bgr`` with Gaussian noise of ``sigma`` grey levels on every pixel and channel (rounded, clipped
+    to 0..255); the image itself when ``sigma`` is 0."""
+    if sigma <= 0.0:
+        return image_bgr
+    noise = rng.standard_normal(image_bgr.shape, dtype=np.float32) * np.float32(sigma)
+    return np.clip(image_bgr.astype(np.float32) + noise, 0.0, 255.0).round().astype(np.uint8)
+
+
 def write_navsim_world(
     root: str | Path,
     config: SynthConfig,
@@ -189,7 +198,11 @@ def write_navsim_world(
         frames = navsim_frames(synth, cameras=config.cameras)
         for i, frame in enumerate(frames):
             for cam in config.cameras:
-                data = encode_jpeg(synth.render(i, cam), config.jpeg_quality)
+                image = synth.render(i, cam)
+                if config.image_noise > 0.0:  # its own stream per image: the same bytes whatever else is drawn
+                    rng = np.random.default_rng((config.seed, index, i, CAMERAS.index(cam)))
+                    image = with_sensor_noise(image, config.image_noise, rng)
+                data = encode_jpeg(image, config.jpeg_quality)
                 written += _replace_into(blobs_dir / frame["cams"][cam]["data_path"], data)
                 images += 1
             total_frames += 1

@@ -50,6 +50,10 @@ def describe(path: str | Path) -> dict[str, Any]:
             "keyframes": counts.get(Topic.EGO_STATE, 0),
             "topics": topics,
             "attachments": [{"name": n, "media_type": m, "bytes": b} for n, m, b in s.attachments],
+            "chunks": [
+                {"compression": kind or "none", "count": n, "bytes": packed, "uncompressed_bytes": raw}
+                for kind, n, packed, raw in s.chunks
+            ],
             "other_metadata": s.other_metadata,
             "has_map": Topic.MAP in counts,
             "has_agents": Topic.AGENTS in counts,

@@ -69,6 +69,8 @@ class LogSummary:
     end_ns: int
     message_count: int
     attachments: tuple[tuple[str, str, int], ...]  # (name, media_type, bytes)
+    # per chunk compression ("" = stored): (compression, chunks, bytes in the file, bytes uncompressed)
+    chunks: tuple[tuple[str, int, int, int], ...] = ()
 
     @property
     def duration_s(self) -> float:
@@ -177,6 +179,12 @@ class LogReader:
             )
         stats = s.statistics
         atts = tuple((a.name, a.media_type, int(a.data_size)) for a in s.attachment_indexes)
+        by_kind: dict[str, list[int]] = {}
+        for c in s.chunk_indexes:
+            tally = by_kind.setdefault(c.compression, [0, 0, 0])
+            tally[0] += 1
+            tally[1] += int(c.compressed_size)
+            tally[2] += int(c.uncompressed_size)
         return LogSummary(
             path=self.name,
             metadata=self.metadata,
@@ -186,6 +194,7 @@ class LogReader:
             end_ns=int(stats.message_end_time) if stats else 0,
             message_count=int(stats.message_count) if stats else 0,
             attachments=atts,
+            chunks=tuple((kind, n, packed, raw) for kind, (n, packed, raw) in sorted(by_kind.items())),
         )
 
     def iter_raw(

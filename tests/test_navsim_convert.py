@@ -159,11 +159,21 @@ def test_cli_convert_and_info(make_navsim_root, tmp_path: Path) -> None:  # type
     assert res.exit_code == 0
     assert "/d3moe/camera/CAM_F0/image" in res.output and "keyframes 6" in res.output
     assert "CAM_L0" not in res.output.split("topics:")[1]
+    assert "  chunks: " in res.output.split("topics:")[0]
     res = runner.invoke(cli, ["info", "--json", str(out / "log-b.mcap")], catch_exceptions=False)
     import json
 
     doc = json.loads(res.output)
     assert doc[0]["keyframes"] == 6 and doc[0]["cameras"] == ["CAM_F0"]
+    # how the chunks are stored, as the file's chunk index says
+    from mcap.reader import make_reader
+
+    with open(out / "log-b.mcap", "rb") as f:
+        index = make_reader(f).get_summary().chunk_indexes  # type: ignore[union-attr]
+    chunks = {c["compression"]: c for c in doc[0]["chunks"]}
+    assert sum(c["count"] for c in chunks.values()) == len(index) > 0
+    assert sum(c["bytes"] for c in chunks.values()) == sum(c.compressed_size for c in index)
+    assert set(chunks) == {c.compression or "none" for c in index}
 
 
 def test_cli_bad_input_is_one_line(tmp_path: Path) -> None:

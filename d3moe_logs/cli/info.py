@@ -52,6 +52,13 @@ def info(files: tuple[str, ...], as_json: bool) -> None:
             [t["topic"], t["schema"], str(t["count"]), "-" if t["rate_hz"] is None else f"{t['rate_hz']:.2f}"]
             for t in d["topics"]
         ]
+        if d["chunks"]:
+            parts = []
+            for c in d["chunks"]:
+                saved = 1.0 - c["bytes"] / c["uncompressed_bytes"] if c["uncompressed_bytes"] else 0.0
+                what = "stored" if c["compression"] == "none" else f"{c['compression']}, {saved:.0%} saved"
+                parts.append(f"{c['count']} {what} ({human_bytes(c['bytes'])})")
+            click.echo(f"  chunks: {'; '.join(parts)}")
         click.echo("  topics:")
         w0 = max(len(r[0]) for r in rows) if rows else 5
         w1 = max(len(r[1]) for r in rows) if rows else 6

@@ -64,7 +64,7 @@ class _Bar:
 @click.option("--no-style-pool", is_flag=True, help="Skip synthesising the style pool.")
 @click.option("--start", "start_s", default=None, type=float, metavar="T", help="Window start: seconds from the recording's start (or Unix seconds).")
 @click.option("--end", "end_s", default=None, type=float, metavar="T", help="Window end (exclusive), same units as --start.")
-@click.option("--compression", default="zstd", show_default=True, type=click.Choice(["zstd", "lz4", "none"]), help="MCAP chunk compression.")
+@click.option("--compression", default="zstd", show_default=True, type=click.Choice(["zstd", "lz4", "none"]), help="MCAP chunk compression (a chunk it would shrink by less than 5 %, e.g. of camera JPEGs, is stored uncompressed).")
 @click.option("--workers", default=0, show_default=True, type=click.IntRange(0, 64), help="Processes for the style pool (0: one per CPU, at most 8).")
 @click.option("--json", "as_json", is_flag=True, help="Print the conversion report as JSON.")
 def convert_rosbag_cmd(

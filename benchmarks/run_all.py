@@ -16,6 +16,7 @@ BENCHES = [
     ("planner latency per preset", ["planner.py", "--presets", "tiny", "small", "--reps", "3"]),
     ("replay vs planner", ["replay.py"]),
     ("NAVSIM conversion (8 cameras, 1920x1080)", ["convert_navsim.py"]),
+    ("NAVSIM conversion, JPEGs of real nuPlan size (synthesis ~4 min once)", ["convert_navsim.py", "--image-noise", "2.5"]),
     ("ROS bag conversion vs rosbags-convert", ["convert_rosbag.py", "--repeat", "1"]),
     ("Rerun recording of 1,000 keyframes", ["view.py"]),
 ]

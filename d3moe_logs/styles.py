@@ -60,13 +60,12 @@ from d3moe_logs.scoring.constants import EGO_FRONT_LENGTH_M, EGO_HALF_WIDTH_M, S
 from d3moe_logs.scoring.forecast import OracleFrames, causal_forecasts
 from d3moe_logs.scoring.paths import (
     Polyline,
-    cumsum_of_runs,
     lane_reference_paths_in_ego_frame,
-    padded_runs,
     project_on_polylines,
     segment_lengths,
 )
 from d3moe_logs.scoring.pdm import ScoringScene, raw_progress_of_centres, score_scenes
+from d3moe_logs.scoring.runs import cumsum_of_runs, first_of_runs, index_in_runs, padded_runs
 from d3moe_logs.scoring.simulate import SimulatedStates, simulate_scenes, smoothstep
 
 log = logging.getLogger(__name__)
@@ -145,7 +144,7 @@ def _lateral_speed_limits(paths: Sequence[_Path]) -> list[np.ndarray]:
     n = np.array([len(grids[k]) for k in curved])
     heading = np.concatenate([np.interp(grids[k], paths[k].s, paths[k].heading) for k in curved])
     # np.gradient on the uniform grid: central differences inside, one-sided at the ends
-    first = _first_of_runs(n)
+    first = first_of_runs(n)
     last = first + n - 1
     rate = np.empty_like(heading)
     rate[1:-1] = (heading[2:] - heading[:-2]) / (2.0 * _CURVE_GRID_M)
@@ -180,11 +179,6 @@ def _curve_speed_limits(paths: Sequence[_Path]) -> list[np.ndarray]:
     return [row[width - len(v) :].copy() for row, v in zip(table, lateral)]
 
 
-def _first_of_runs(counts: np.ndarray) -> np.ndarray:
-    """(K,) where each run of ``counts`` (K,) consecutive elements starts in their concatenation."""
-    return np.cumsum(counts) - counts
-
-
 def _unwrap(angles: np.ndarray) -> np.ndarray:
     """``np.unwrap(angles, axis=-1)`` of a float64 array, bit for bit; quick when no step reaches pi (no
     correction)."""
@@ -198,7 +192,7 @@ def _unwrap(angles: np.ndarray) -> np.ndarray:
 def _headings_of_runs(xy: np.ndarray, counts: np.ndarray) -> np.ndarray:
     """The heading at each point of runs of ``counts`` (K,) consecutive points (at least two each) of (P, 2)
     ``xy``: the direction of ``np.gradient(run, axis=0)`` (with its arithmetic), unwrapped along the run."""
-    first = _first_of_runs(counts)
+    first = first_of_runs(counts)
     last = first + counts - 1
     d = np.empty_like(xy)
     d[1:-1] = (xy[2:] - xy[:-2]) / 2.0  # (central differences; the runs' ends are set next)
@@ -238,7 +232,7 @@ def _build_paths(
     # the extensions' points at u = 1, 2, ... m from the end: len(np.arange(1.0, extension + 1.0, 1.0)) each
     n_ext = np.ceil(0.4 * seg.sum(axis=1) + 20.0 + 1.0 - 1.0).astype(np.int64)
     ext_row = np.repeat(rows, n_ext)
-    u = (np.arange(int(n_ext.sum())) - np.repeat(_first_of_runs(n_ext), n_ext) + 1).astype(np.float64)
+    u = (index_in_runs(n_ext) + 1).astype(np.float64)
     ext_xy = np.empty((len(u), 2))
     along_lane = np.zeros(k_n, dtype=bool)
     with_lane = [k for k, lane in enumerate(lanes) if lane is not None]
@@ -266,7 +260,7 @@ def _build_paths(
         n_lane = np.zeros(k_n, dtype=np.int64)
         n_lane[with_lane] = [len(lane.points) for lane in lines]
         lane_pts = np.concatenate([lane.points for lane in lines])
-        start = np.minimum(np.maximum(after - 1, 0), n_lane[r] - 2) + (np.cumsum(n_lane) - n_lane)[r]
+        start = np.minimum(np.maximum(after - 1, 0), n_lane[r] - 2) + first_of_runs(n_lane)[r]
         d = lane_pts[start + 1] - lane_pts[start]
         hs = np.arctan2(d[:, 1], d[:, 0])
         offset = lat0[r] * (1.0 - smoothstep(u[at] / 20.0))
@@ -274,7 +268,7 @@ def _build_paths(
     if not along_lane.all():
         # with the final curvature: the heading's change over the last 5 m of the base (no curvature over less
         # than 1 m; the first kept point at or past 5 m before the end, as np.searchsorted finds it)
-        back = np.cumsum(n_base) - n_base + (keep & (s < (s_end - 5.0)[:, None])).sum(axis=1)
+        back = first_of_runs(n_base) + (keep & (s < (s_end - 5.0)[:, None])).sum(axis=1)
         span = s_end - s_base[back]
         with np.errstate(divide="ignore", invalid="ignore"):
             kappa = np.where(span > 1.0, np.clip((end_h - h_base[back]) / span, -0.2, 0.2), 0.0)
@@ -290,7 +284,7 @@ def _build_paths(
     # each extension's line from the base's end: headings (continuing the base's unwrapped heading), arc lengths
     n_line = n_ext + 1
     is_end = np.zeros(int(n_line.sum()), dtype=bool)
-    is_end[_first_of_runs(n_line)] = True
+    is_end[first_of_runs(n_line)] = True
     line_xy = np.empty((len(is_end), 2))
     line_xy[is_end] = end_xy
     line_xy[~is_end] = ext_xy
@@ -299,7 +293,7 @@ def _build_paths(
     ext_h = line_h[~is_end] + (2.0 * np.pi * turns)[ext_row]
     line_seg = segment_lengths(line_xy)  # (the steps from one line's end to the next one's start are dropped)
     inner = np.ones(len(line_seg), dtype=bool)
-    inner[_first_of_runs(n_line)[1:] - 1] = False
+    inner[first_of_runs(n_line)[1:] - 1] = False
     ext_s = s_end[ext_row] + cumsum_of_runs(line_seg[inner], n_ext)
 
     # base and extension, row by row, without points closer than 1 mm to the one before
@@ -310,7 +304,7 @@ def _build_paths(
     n_all = n_base + n_ext
     kept = np.ones(len(all_s), dtype=bool)
     kept[1:] = all_s[1:] - all_s[:-1] > 1e-3
-    kept[_first_of_runs(n_all)] = True
+    kept[first_of_runs(n_all)] = True
     all_s, all_xy, all_h = all_s[kept], all_xy[kept], all_h[kept]
     ends = np.cumsum(np.bincount(np.repeat(rows, n_all)[kept], minlength=k_n)).tolist()
     return [
@@ -356,10 +350,10 @@ def _leads(paths: Sequence[_Path], forecasts: Sequence[AgentForecast]) -> list[t
     agent_line = np.repeat(np.arange(n_lines), n_agents)  # (A,)
     x, y = boxes[..., ForecastColumn.X], boxes[..., ForecastColumn.Y]
     half = boxes[..., ForecastColumn.WIDTH] / 2.0 + EGO_HALF_WIDTH_M + 0.3
-    reach = np.maximum.reduceat(half.reshape(-1), _first_of_runs(n_agents) * n_t)  # (lines,) as half.max()
+    reach = np.maximum.reduceat(half.reshape(-1), first_of_runs(n_agents) * n_t)  # (lines,) as half.max()
     pts = np.concatenate([line.points for line in act_lines])
     n_pts = np.array([len(line.points) for line in act_lines])
-    pt_first = _first_of_runs(n_pts)
+    pt_first = first_of_runs(n_pts)
     lo = np.minimum.reduceat(pts, pt_first, axis=0) - reach[:, None]  # (lines, 2)
     hi = np.maximum.reduceat(pts, pt_first, axis=0) + reach[:, None]
     lo_a, hi_a = lo[agent_line][:, None], hi[agent_line][:, None]  # (A, 1, 2)
@@ -369,9 +363,7 @@ def _leads(paths: Sequence[_Path], forecasts: Sequence[AgentForecast]) -> list[t
         # stretches of _LEAD_STRETCH segments: points c .. c + _LEAD_STRETCH (or to the end) of each line
         n_st = (n_pts - 2) // _LEAD_STRETCH + 1  # len(np.arange(0, n - 1, _LEAD_STRETCH))
         st_line = np.repeat(np.arange(n_lines), n_st)
-        st_first = pt_first[st_line] + _LEAD_STRETCH * (
-            np.arange(int(n_st.sum())) - np.repeat(_first_of_runs(n_st), n_st)
-        )
+        st_first = pt_first[st_line] + _LEAD_STRETCH * index_in_runs(n_st)
         st_last = np.minimum(st_first + _LEAD_STRETCH, (pt_first + n_pts - 1)[st_line])
         # (np.minimum.reduceat runs to the next stretch's first point, or the next line's: the last point of
         # a line's last stretch, which it contains)
@@ -396,7 +388,7 @@ def _leads(paths: Sequence[_Path], forecasts: Sequence[AgentForecast]) -> list[t
     inside = valid & (np.abs(lat) < half) & (s > 0.0) & (s < end[agent_line][:, None])
     rear = np.where(inside, s - boxes[..., ForecastColumn.LENGTH] / 2.0, np.inf)  # (A, 41)
     # the nearest rear per line and time step: the first least of its agents' (padded with inf)
-    agent_first = _first_of_runs(n_agents)
+    agent_first = first_of_runs(n_agents)
     table = np.full((n_lines, int(n_agents.max()), n_t), np.inf)
     table[agent_line, np.arange(len(agent_line)) - agent_first[agent_line]] = rear
     nearest = agent_first[:, None] + np.argmin(table, axis=1)  # (lines, 41) the agent
@@ -482,7 +474,7 @@ def _layout(kinds: tuple[tuple[Style, int, bool, bool, int], ...]) -> _Layout:
     stages = [0] + [stage for _, stage, *_ in kinds]
     fallbacks = [False] + [fallback for _, _, fallback, *_ in kinds]
     first = per_row([True] + [first_round for *_, first_round, _ in kinds], bool)  # (the logged drive too)
-    member = np.arange(int(sizes.sum())) - np.repeat(np.cumsum(sizes) - sizes, sizes)
+    member = index_in_runs(sizes)
     member.setflags(write=False)
     rows = np.flatnonzero(first)
     rows.setflags(write=False)

@@ -32,6 +32,7 @@ from d3moe_logs.contract import BoxColumn
 from d3moe_logs.geometry import wrap_angle
 from d3moe_logs.records import Agents, EgoState
 from d3moe_logs.scoring.constants import AGENT_CLASSES, SIM_DT_S, SIM_STEPS, STATIC_CLASSES
+from d3moe_logs.scoring.runs import first_of_runs, index_in_runs, rows_of_runs
 
 log = logging.getLogger(__name__)
 
@@ -292,9 +293,7 @@ class OracleFrames:
         seen = self._counts[frames] > 0
         frames, window = frames[seen], window[seen]  # the window's frames with boxes, in its order
         count = self._counts[frames]
-        rows = np.repeat(self._frame_start[frames] - (np.cumsum(count) - count), count) + np.arange(
-            count.sum()
-        )
+        rows = rows_of_runs(self._frame_start[frames], count)
         row_window = np.repeat(window, count)
         # tracks are numbered in order of first sighting, which also gives their size and class
         key = row_window * len(self._track_ids) + self._codes[rows]
@@ -325,8 +324,8 @@ class OracleFrames:
             srt = np.lexsort((samples[:, 0], track))  # by track, then time (stable: frame order breaks ties)
             samples, track = samples[srt], track[srt]
             per_track_count = np.bincount(track, minlength=n)
-            start = np.cumsum(per_track_count) - per_track_count
-            slot = np.arange(len(track)) - start[track]
+            start = first_of_runs(per_track_count)
+            slot = index_in_runs(per_track_count)  # (samples are sorted by track)
             # (n, S) per track, padded with its last sample (zero steps: nothing to unwrap or interpolate)
             pad = np.repeat((start + per_track_count - 1)[:, None], int(per_track_count.max()), axis=1)
             pad[track, slot] = np.arange(len(track))

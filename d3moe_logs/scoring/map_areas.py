@@ -30,6 +30,7 @@ from d3moe_logs.geometry import wrap_angle
 from d3moe_logs.maps import MapData
 from d3moe_logs.scoring.constants import EGO_CIRCUMRADIUS_M
 from d3moe_logs.scoring.paths import LaneIndex, Polyline, SegmentGrid, lane_index
+from d3moe_logs.scoring.runs import first_of_runs, rows_of_runs
 from d3moe_logs.scoring.simulate import SimulatedStates
 
 _ALIGNED_RAD = np.pi / 2.0
@@ -158,9 +159,9 @@ class AlignedLanes:
         ``cell_keys``)."""
         g = self.grid
         count = g.cell_end[cells] - g.cell_start[cells]  # >= 1
-        first = np.cumsum(count) - count
+        first = first_of_runs(count)
         cell_e = np.repeat(np.arange(len(cells)), count)  # element e: cell cell_e against segment seg
-        seg = g.cell_segs[np.arange(len(cell_e)) + np.repeat(g.cell_start[cells] - first, count)]
+        seg = g.cell_segs[rows_of_runs(g.cell_start[cells], count)]
         heading = g.heading[seg]
         spread = wrap_angle(heading - heading[first][cell_e])  # from the cell's first segment's direction
         lo, hi = np.minimum.reduceat(spread, first), np.maximum.reduceat(spread, first)

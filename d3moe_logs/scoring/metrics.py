@@ -48,6 +48,7 @@ from d3moe_logs.scoring.constants import (
 from d3moe_logs.scoring.forecast import AgentForecast, ForecastColumn
 from d3moe_logs.scoring.map_areas import EgoAreas
 from d3moe_logs.scoring.paths import Polyline, PolylineSegments, arc_lengths_on_paths
+from d3moe_logs.scoring.runs import rows_of_runs
 from d3moe_logs.scoring.savgol import savgol_matrix
 from d3moe_logs.scoring.simulate import SimulatedStates, blockwise_matmul
 
@@ -352,7 +353,7 @@ class _PairFinder:
         count = n_rows[scene_k]
         n_cols = len(t_agent)
         j_e = np.repeat(j_k, count)
-        r_e = np.arange(len(j_e)) + np.repeat(row_cut[scene_k] - (np.cumsum(count) - count), count)
+        r_e = rows_of_runs(row_cut[scene_k], count)
         cell_e = r_e * n_cols + j_e  # (row, column) in the (R, J) arrays, flat
         b1 = px.astype(np.float32).reshape(-1)[cell_e] - np.repeat(bx_k, count)
         np.square(b1, out=b1)

@@ -27,6 +27,7 @@ from d3moe_logs.scoring.constants import (
     PATH_FORWARD_EXTENSION_M,
     REFERENCE_LANE_LENGTH_M,
 )
+from d3moe_logs.scoring.runs import cumsum_of_runs, first_of_runs, index_in_runs, rows_of_runs
 
 log = logging.getLogger(__name__)
 
@@ -71,25 +72,6 @@ class SortedPoints:
             order = np.argsort(self.flat[:, axis])
             self._orders[axis] = (order, np.ascontiguousarray(self.flat[order]))
         return self._orders[axis]
-
-
-def padded_runs(values: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The runs of ``counts`` (K,) consecutive ``values`` (flat) as the rows of a (K, max count) table, each
-    padded with its last value; and the (K, max count) mask of the values (``table[mask]`` gives them back)."""
-    width = int(counts.max()) if len(counts) else 0
-    mask = np.arange(width) < counts[:, None]
-    last = values[np.maximum(np.cumsum(counts) - 1, 0)] if len(values) else np.zeros(len(counts))
-    table = np.repeat(last[:, None], width, axis=1)
-    table[mask] = values
-    return table, mask
-
-
-def cumsum_of_runs(values: np.ndarray, counts: np.ndarray) -> np.ndarray:
-    """Each run's own ``np.cumsum`` of ``counts`` (K,) consecutive ``values`` (flat), bit for bit: summed along
-    a padded row each (a cumsum over the concatenation would carry the runs before into each run's sums)."""
-    table, mask = padded_runs(values, counts)
-    out: np.ndarray = np.cumsum(table, axis=1)[mask]
-    return out
 
 
 @dataclass(frozen=True, eq=False)
@@ -440,8 +422,7 @@ class SegmentGrid:
         n_seg = np.array([len(line.points) - 1 for line in lines], dtype=np.int64)
         self.n_lines = len(lines)
         self.line_of = np.repeat(np.arange(len(lines)), n_seg)  # (S,) polyline of each segment
-        first_seg = np.cumsum(n_seg) - n_seg
-        self.local = np.arange(int(n_seg.sum())) - np.repeat(first_seg, n_seg)  # (S,) index in its polyline
+        self.local = index_in_runs(n_seg)  # (S,) index in its polyline
         self.first = self.local == 0
         self.last = self.local == np.repeat(n_seg - 1, n_seg)
         if len(lines):
@@ -463,7 +444,7 @@ class SegmentGrid:
         # pieces of at most one cell along each segment
         n_piece = np.maximum(1, np.ceil(seg_len / self.cell_m).astype(np.int64))
         seg_of_piece = np.repeat(np.arange(len(a)), n_piece)
-        k = np.arange(int(n_piece.sum())) - np.repeat(np.cumsum(n_piece) - n_piece, n_piece)
+        k = index_in_runs(n_piece)
         f0 = (k / n_piece[seg_of_piece])[:, None]
         f1 = ((k + 1) / n_piece[seg_of_piece])[:, None]
         p0 = a[seg_of_piece] + f0 * self.d[seg_of_piece]
@@ -478,7 +459,7 @@ class SegmentGrid:
         span = ihi - ilo + 1  # (pieces, 2)
         count = span[:, 0] * span[:, 1]
         piece = np.repeat(np.arange(len(lo)), count)
-        j = np.arange(int(count.sum())) - np.repeat(np.cumsum(count) - count, count)
+        j = index_in_runs(count)
         cx = ilo[piece, 0] + j % span[piece, 0]
         cy = ilo[piece, 1] + j // span[piece, 0]
         n_s = max(1, len(a))
@@ -557,7 +538,7 @@ class SegmentGrid:
             p_in, pos = p_in[hit], pos[hit]
             first_of, count = self.cell_start[pos], self.cell_end[pos] - self.cell_start[pos]
         p_idx = np.repeat(p_in, count)
-        seg = self.cell_segs[np.repeat(first_of - (np.cumsum(count) - count), count) + np.arange(len(p_idx))]
+        seg = self.cell_segs[rows_of_runs(first_of, count)]
         if line_mask is not None and not line_mask.all():
             if mask_of_point is None:
                 keep = line_mask[self.line_of[seg]]
@@ -618,7 +599,7 @@ class _Runs:
         that order and the runs' segment order."""
         n = self.length[runs]
         point_e = np.repeat(point_of, n)
-        seg_e = self.segs[np.repeat(self.start[runs] - (np.cumsum(n) - n), n) + np.arange(len(point_e))]
+        seg_e = self.segs[rows_of_runs(self.start[runs], n)]
         return point_e, seg_e
 
 
@@ -707,10 +688,10 @@ class PolylineSegments:
         segs = np.flatnonzero(searched)  # grouped by polyline, in order
         count = np.bincount(self.line_of[segs], minlength=len(self.n_seg))  # (L,) searched segments
         n_runs = -(-count // _NEAREST_RUN)
-        first_run = np.cumsum(n_runs) - n_runs
+        first_run = first_of_runs(n_runs)
         line_of_run = np.repeat(np.arange(len(count)), n_runs)
-        k = np.arange(len(line_of_run)) - first_run[line_of_run]  # the run's place in its polyline
-        start = (np.cumsum(count) - count)[line_of_run] + k * _NEAREST_RUN
+        k = index_in_runs(n_runs)  # the run's place in its polyline
+        start = first_of_runs(count)[line_of_run] + k * _NEAREST_RUN
         length = np.minimum(count[line_of_run] - k * _NEAREST_RUN, _NEAREST_RUN)
         lo = np.minimum.reduceat(self.lo[segs], start, axis=0)  # (R, 2) each run's box
         hi = np.maximum.reduceat(self.hi[segs], start, axis=0)
@@ -856,7 +837,7 @@ class LaneIndex:
         d = np.concatenate([line._segments[1] for line in lines])
         len2 = np.concatenate([line._segments[2] for line in lines])
         heading = np.concatenate([line.segment_headings for line in lines])
-        return a, d, len2, heading, np.cumsum(count) - count, count
+        return a, d, len2, heading, first_of_runs(count), count
 
     @cached_property
     def segment_start_m(self) -> np.ndarray:
@@ -927,7 +908,7 @@ def _first_argmin(values: np.ndarray, counts: np.ndarray) -> np.ndarray:
     n = np.asarray(counts, dtype=np.int64)
     if len(n) == 0:
         return np.zeros(0, dtype=np.int64)
-    starts = np.cumsum(n) - n
+    starts = first_of_runs(n)
     if (n == n[0]).all():  # runs of one length: the rows of one array
         return np.argmin(values.reshape(len(n), int(n[0])), axis=1) + starts
     v = np.where(np.isnan(values), -np.inf, values)
@@ -944,7 +925,7 @@ def _run_means(values: np.ndarray, counts: Sequence[int]) -> np.ndarray:
     rows of one array (``mean(axis=1)`` sums each row as ``np.mean`` sums it alone)."""
     n = np.asarray(counts, dtype=np.int64)
     out = np.empty(len(n))
-    starts = np.cumsum(n) - n
+    starts = first_of_runs(n)
     for m in np.unique(n).tolist():
         runs = np.flatnonzero(n == m)
         out[runs] = values[starts[runs][:, None] + np.arange(m)].mean(axis=1)
@@ -959,7 +940,7 @@ def _project_each(
     ``Polyline._project_dense``'s arithmetic against every segment of the lane."""
     a, d, len2, _, first_seg, n_seg = index.segments
     count = n_seg[lanes]
-    seg = np.repeat(first_seg[lanes] - (np.cumsum(count) - count), count) + np.arange(int(count.sum()))
+    seg = rows_of_runs(first_seg[lanes], count)
     dx, dy = d[seg, 0], d[seg, 1]
     rel_x = np.repeat(points[:, 0], count) - a[seg, 0]
     rel_y = np.repeat(points[:, 1], count) - a[seg, 1]

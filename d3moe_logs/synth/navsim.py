@@ -160,9 +160,7 @@ def encode_jpeg(image_bgr: np.ndarray, quality: int) -> bytes:
 
 def with_sensor_noise(image_bgr: np.ndarray, sigma: float, rng: np.random.Generator) -> np.ndarray:
     """``image_bgr`` with Gaussian noise of ``sigma`` grey levels on every pixel and channel (rounded, clipped
-    to 0..255); the image itself when ``sigma`` is 0."""
-    if sigma <= 0.0:
-        return image_bgr
+    to 0..255)."""
     noise = rng.standard_normal(image_bgr.shape, dtype=np.float32) * np.float32(sigma)
     return np.clip(image_bgr.astype(np.float32) + noise, 0.0, 255.0).round().astype(np.uint8)
 
